@@ -1,0 +1,504 @@
+"""Reading DICOM radiographs (single- and multi-frame, native or compressed) lazily.
+
+Decoding goes through pydicom 3's pixel-data decoders (`pydicom.pixels.get_decoder`), which use
+pillow, pylibjpeg (libjpeg, openjpeg, rle) and pyjpegls as plug-ins. A file is parsed once, up to
+the Pixel Data element; each frame is then read from the file on demand, using a per-frame
+offset table for encapsulated (compressed) data, so a cine is never held in memory as a whole
+unless the caller asks for it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import struct
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pydicom
+import pydicom.errors
+from pydicom.dataset import Dataset
+from pydicom.pixels import as_pixel_options, get_decoder, pixel_array
+from pydicom.uid import UID, DeflatedExplicitVRLittleEndian
+
+from ._frames import GeometryHints, LazyFrames, Radiographs, RadiographReadError
+
+_PIXEL_DATA = 0x7FE00010
+_FLOAT_PIXEL_DATA = (0x7FE00008, 0x7FE00009)
+_ITEM = 0xFFFEE000
+_SEQ_DELIM = 0xFFFEE0DD
+_UNDEFINED = 0xFFFFFFFF
+_LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)  # ITU-R BT.601, as JPEG's Y
+
+
+@dataclasses.dataclass(frozen=True)
+class _Layout:
+    """Where a file's pixel data is and how to decode one frame of it."""
+
+    path: str
+    ds: Dataset  # everything before Pixel Data
+    n_frames: int
+    rows: int
+    cols: int
+    value_offset: int  # first byte of the Pixel Data value in the file
+    opts: dict[str, Any]  # pydicom decoding options
+    in_memory: Dataset | None  # whole dataset, for syntaxes that cannot be read in place
+
+
+def _error(path: str, problem: str) -> RadiographReadError:
+    return RadiographReadError(path, problem)
+
+
+def _install_hint(decoder: Any) -> str:
+    missing = getattr(decoder, "missing_dependencies", None) or []
+    return "; ".join(str(m) for m in missing) or "no decoding plug-in is available"
+
+
+def _int_attr(path: str, ds: Dataset, keyword: str, default: int | None = None) -> int:
+    value = ds.get(keyword, None)
+    if value is None or value == "":
+        if default is not None:
+            return default
+        raise _error(path, f"DICOM image attribute {keyword} is missing; cannot decode pixels")
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        raise _error(path, f"DICOM attribute {keyword} has an unusable value {value!r}") from None
+
+
+def _walk_fragments(path: str, f: Any, file_size: int) -> tuple[list[int], list[int], list[int]]:
+    """Parse encapsulated Pixel Data at the file position: (basic offsets, fragment offsets
+    relative to the first item after the Basic Offset Table, fragment lengths)."""
+    head = f.read(8)
+    if len(head) < 8:
+        raise _error(path, "file is truncated inside the encapsulated Pixel Data")
+    tag_g, tag_e, length = struct.unpack("<HHL", head)
+    if (tag_g << 16 | tag_e) != _ITEM:
+        raise _error(path, "encapsulated Pixel Data does not start with a Basic Offset Table item")
+    bot = f.read(length)
+    if len(bot) < length or length % 4:
+        raise _error(path, "the Basic Offset Table of the Pixel Data is truncated or malformed")
+    basic = list(struct.unpack(f"<{length // 4}L", bot))
+    start = f.tell()
+    offsets: list[int] = []
+    lengths: list[int] = []
+    pos = start
+    while True:
+        f.seek(pos)
+        head = f.read(8)
+        if len(head) < 8:
+            raise _error(
+                path,
+                f"file is truncated: the encapsulated Pixel Data ends after {len(offsets)} "
+                "fragments without a sequence delimiter",
+            )
+        tag_g, tag_e, length = struct.unpack("<HHL", head)
+        tag = tag_g << 16 | tag_e
+        if tag == _SEQ_DELIM:
+            break
+        if tag != _ITEM or length == _UNDEFINED:
+            raise _error(path, f"malformed encapsulated Pixel Data at byte {pos}")
+        if pos + 8 + length > file_size:
+            raise _error(
+                path,
+                f"file is truncated: Pixel Data fragment {len(offsets)} needs {length} bytes "
+                f"but the file ends {file_size - pos - 8} bytes after its start",
+            )
+        offsets.append(pos - start)
+        lengths.append(length)
+        pos += 8 + length
+    return basic, offsets, lengths
+
+
+def _layout(path: str) -> _Layout:
+    """Parse a DICOM file up to its Pixel Data and work out how to read single frames."""
+    file_size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        try:
+            ds = pydicom.dcmread(f, stop_before_pixels=True)
+        except pydicom.errors.InvalidDicomError:
+            raise _error(path, "not a DICOM file (no 'DICM' marker and no DICOM header)") from None
+        except Exception as exc:  # pydicom raises many types on corrupt headers
+            raise _error(path, f"corrupt or truncated DICOM header ({exc})") from None
+        meta = getattr(ds, "file_meta", None)
+        tsyntax = None if meta is None else meta.get("TransferSyntaxUID", None)
+        if not tsyntax:
+            raise _error(path, "DICOM file meta has no TransferSyntaxUID; cannot decode pixels")
+        tsyntax = UID(tsyntax)
+        in_memory = None
+        vr = None
+        length = 0
+        if tsyntax == DeflatedExplicitVRLittleEndian:
+            # The whole dataset is one zlib stream: there is no frame to seek to.
+            try:
+                in_memory = pydicom.dcmread(path)
+            except Exception as exc:
+                raise _error(path, f"corrupt deflated DICOM file ({exc})") from None
+            if "PixelData" not in in_memory:
+                raise _error(path, "DICOM file has no Pixel Data (it holds no image)")
+            ds = in_memory
+        else:
+            head = f.read(8)
+            if len(head) < 8:
+                raise _error(path, "DICOM file has no Pixel Data (it holds no image)")
+            endian = "<" if tsyntax.is_little_endian else ">"
+            group, elem = struct.unpack(f"{endian}HH", head[:4])
+            tag = group << 16 | elem
+            if tag in _FLOAT_PIXEL_DATA:
+                raise _error(path, "Float/Double Float Pixel Data is not supported for radiographs")
+            if tag != _PIXEL_DATA:
+                raise _error(path, "DICOM file has no Pixel Data (it holds no image)")
+            if tsyntax.is_implicit_VR:
+                (length,) = struct.unpack(f"{endian}L", head[4:])
+            else:
+                vr = head[4:6].decode("ascii", "replace")
+                length = struct.unpack(f"{endian}L", f.read(4))[0]
+        value_offset = f.tell()
+
+        try:
+            decoder = get_decoder(tsyntax)
+        except NotImplementedError:
+            raise _error(
+                path, f"transfer syntax {tsyntax.name} ({tsyntax}) is not supported by pydicom"
+            ) from None
+        if not decoder.is_available:
+            raise _error(
+                path,
+                f"cannot decode transfer syntax {tsyntax.name}: install a decoder ({_install_hint(decoder)})",
+            )
+
+        rows = _int_attr(path, ds, "Rows")
+        cols = _int_attr(path, ds, "Columns")
+        samples = _int_attr(path, ds, "SamplesPerPixel", 1)
+        bits = _int_attr(path, ds, "BitsAllocated")
+        _int_attr(path, ds, "BitsStored", bits)
+        if "PhotometricInterpretation" not in ds:
+            raise _error(path, "DICOM attribute PhotometricInterpretation is missing")
+        n_frames = _int_attr(path, ds, "NumberOfFrames", 1)
+        if n_frames < 1 or rows < 1 or cols < 1:
+            raise _error(path, f"DICOM image has {n_frames} frames of {rows} x {cols} pixels")
+        if samples not in (1, 3):
+            raise _error(path, f"SamplesPerPixel = {samples} is not supported (1 or 3)")
+
+        opts = as_pixel_options(ds)
+        opts.update(
+            transfer_syntax_uid=tsyntax, pixel_keyword="PixelData", number_of_frames=n_frames
+        )
+        if vr is not None:
+            opts["pixel_vr"] = vr
+
+        if in_memory is not None:
+            pass
+        elif tsyntax.is_encapsulated:
+            if length != _UNDEFINED:
+                raise _error(path, "compressed Pixel Data is not encapsulated (defined length)")
+            basic, offsets, lengths = _walk_fragments(path, f, file_size)
+            if len(offsets) == n_frames:
+                # One fragment per frame (what nearly every scanner writes): an explicit
+                # offset table makes each frame one seek, whatever the Basic Offset Table holds.
+                opts["extended_offsets"] = (offsets, lengths)
+            elif len(offsets) < n_frames:
+                raise _error(
+                    path,
+                    f"Pixel Data holds {len(offsets)} fragments for {n_frames} frames "
+                    "(truncated or wrong NumberOfFrames)",
+                )
+            elif basic and len(basic) != n_frames:
+                raise _error(
+                    path, f"Basic Offset Table has {len(basic)} entries for {n_frames} frames"
+                )
+        else:
+            if length == _UNDEFINED:
+                raise _error(path, "uncompressed Pixel Data has an undefined length")
+            frame_bytes = rows * cols * samples * bits // 8 if bits % 8 == 0 else None
+            expected = (
+                n_frames * frame_bytes
+                if frame_bytes is not None
+                else -(-n_frames * rows * cols * samples * bits // 8)
+            )
+            if length < expected:
+                raise _error(
+                    path,
+                    f"Pixel Data holds {length} bytes but {n_frames} frames of {rows} x {cols} "
+                    f"x {samples} at {bits} bits need {expected}",
+                )
+            if value_offset + expected > file_size:
+                raise _error(
+                    path,
+                    f"file is truncated: Pixel Data needs {expected} bytes, the file holds "
+                    f"{file_size - value_offset} after the Pixel Data header",
+                )
+    return _Layout(path, ds, n_frames, rows, cols, value_offset, opts, in_memory)
+
+
+def _float(ds: Dataset, keyword: str, notes: list[str]) -> float | None:
+    value = ds.get(keyword, None)
+    if value is None or value == "":
+        return None
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        notes.append(f"{keyword} = {value!r} is not a number; ignored")
+        return None
+    if not np.isfinite(out):
+        notes.append(f"{keyword} = {value!r} is not finite; ignored")
+        return None
+    return out
+
+
+def _spacing_uv(ds: Dataset, keyword: str, notes: list[str]) -> tuple[float, float] | None:
+    """DICOM spacing `[row spacing, column spacing]` → our `(du, dv)` = (column, row)."""
+    value = ds.get(keyword, None)
+    if value is None or value == "":
+        return None
+    try:
+        row_mm, col_mm = (float(x) for x in value)
+    except (TypeError, ValueError):
+        notes.append(f"{keyword} = {value!r} is not two numbers; ignored")
+        return None
+    if not (np.isfinite(row_mm) and np.isfinite(col_mm) and row_mm > 0 and col_mm > 0):
+        notes.append(f"{keyword} = {value!r} is not two positive numbers; ignored")
+        return None
+    return (col_mm, row_mm)
+
+
+def _text(ds: Dataset, keyword: str) -> str | None:
+    value = ds.get(keyword, None)
+    if value is None:
+        return None
+    text = str(value).strip()
+    return text or None
+
+
+def geometry_hints(ds: Dataset, notes: list[str]) -> GeometryHints:
+    """The `GeometryHints` held in a dataset's tags (None for each missing one)."""
+    meta = getattr(ds, "file_meta", None)
+    tsyntax = None if meta is None else meta.get("TransferSyntaxUID", None)
+    return GeometryHints(
+        sid_mm=_float(ds, "DistanceSourceToDetector", notes),
+        sod_mm=_float(ds, "DistanceSourceToPatient", notes),
+        primary_angle_deg=_float(ds, "PositionerPrimaryAngle", notes),
+        secondary_angle_deg=_float(ds, "PositionerSecondaryAngle", notes),
+        imager_pixel_spacing_mm=_spacing_uv(ds, "ImagerPixelSpacing", notes),
+        pixel_spacing_mm=_spacing_uv(ds, "PixelSpacing", notes),
+        magnification_factor=_float(ds, "EstimatedRadiographicMagnificationFactor", notes),
+        intensifier_size_mm=_float(ds, "IntensifierSize", notes),
+        manufacturer=_text(ds, "Manufacturer"),
+        model=_text(ds, "ManufacturerModelName"),
+        modality=_text(ds, "Modality"),
+        photometric_interpretation=_text(ds, "PhotometricInterpretation"),
+        transfer_syntax=None if not tsyntax else UID(tsyntax).name,
+    )
+
+
+def frame_times(
+    ds: Dataset, n_frames: int, notes: list[str]
+) -> tuple[np.ndarray | None, str | None]:
+    """Per-frame times (s, first frame at 0) from FrameTimeVector, FrameTime or CineRate."""
+    vector = ds.get("FrameTimeVector", None)
+    if vector is not None and vector != "":
+        try:
+            inc_ms = np.atleast_1d(np.asarray([float(x) for x in np.atleast_1d(vector)]))
+        except (TypeError, ValueError):
+            inc_ms = np.array([np.nan])
+        if inc_ms.shape == (n_frames,) and np.all(np.isfinite(inc_ms)) and np.all(inc_ms[1:] > 0):
+            # Increments between frames in ms; the first frame's increment is 0 by definition.
+            return np.cumsum(np.concatenate([[0.0], inc_ms[1:]])) / 1000.0, "FrameTimeVector"
+        notes.append(
+            f"FrameTimeVector has {inc_ms.size} values for {n_frames} frames or non-positive "
+            "increments; ignored"
+        )
+    frame_time_ms = _float(ds, "FrameTime", notes)
+    if frame_time_ms is not None:
+        if frame_time_ms > 0:
+            return np.arange(n_frames) * (frame_time_ms / 1000.0), "FrameTime"
+        notes.append(f"FrameTime = {frame_time_ms} ms is not positive; ignored")
+    rate = _float(ds, "CineRate", notes)
+    if rate is not None:
+        if rate > 0:
+            return np.arange(n_frames) / rate, "CineRate"
+        notes.append(f"CineRate = {rate} is not positive; ignored")
+    return None, None
+
+
+@dataclasses.dataclass(frozen=True)
+class _Pixels:
+    """How stored values become returned values (same for every frame of a file)."""
+
+    dtype: np.dtype[Any]
+    colour: bool
+    mask: int | None  # AND mask for unsigned data with BitsStored < BitsAllocated
+    invert: bool
+    max_stored: int  # for inverting unsigned data
+    signed: bool
+    slope: float
+    intercept: float
+
+
+def _pixel_plan(
+    layout: _Layout, *, invert: bool | None, rescale: bool, notes: list[str]
+) -> _Pixels:
+    ds, path = layout.ds, layout.path
+    bits = _int_attr(path, ds, "BitsAllocated")
+    stored = _int_attr(path, ds, "BitsStored", bits)
+    signed = _int_attr(path, ds, "PixelRepresentation", 0) == 1
+    samples = _int_attr(path, ds, "SamplesPerPixel", 1)
+    photometric = str(ds.PhotometricInterpretation).strip().upper()
+    if bits not in (1, 8, 16, 32) or not 1 <= stored <= bits:
+        raise _error(path, f"BitsAllocated = {bits}, BitsStored = {stored} is not supported")
+    base = np.dtype(f"{'i' if signed else 'u'}{max(bits, 8) // 8}")
+    colour = samples == 3
+    if colour:
+        notes.append(f"{photometric} colour frames converted to grey (ITU-R BT.601 luma)")
+    elif photometric not in ("MONOCHROME1", "MONOCHROME2"):
+        raise _error(path, f"PhotometricInterpretation {photometric} is not supported")
+    do_invert = (photometric == "MONOCHROME1") if invert is None else bool(invert)
+    if do_invert and photometric == "MONOCHROME1":
+        notes.append("MONOCHROME1 data inverted to MONOCHROME2 polarity (larger = brighter)")
+    elif do_invert:
+        notes.append(f"{photometric} data inverted on request")
+    elif photometric == "MONOCHROME1":
+        notes.append("MONOCHROME1 kept as stored (larger = darker on display)")
+    slope = _float(ds, "RescaleSlope", notes)
+    intercept = _float(ds, "RescaleIntercept", notes)
+    slope = 1.0 if slope is None else slope
+    intercept = 0.0 if intercept is None else intercept
+    if not rescale or (slope == 1.0 and intercept == 0.0):
+        slope, intercept = 1.0, 0.0
+    else:
+        notes.append(f"RescaleSlope {slope:g} and RescaleIntercept {intercept:g} applied (float32)")
+    dtype = np.dtype(np.float32) if (slope, intercept) != (1.0, 0.0) else base
+    mask = (1 << stored) - 1 if (not signed and stored < max(bits, 8) and bits > 1) else None
+    return _Pixels(dtype, colour, mask, do_invert, (1 << stored) - 1, signed, slope, intercept)
+
+
+def _postprocess(arr: np.ndarray, plan: _Pixels, base: np.dtype[Any]) -> np.ndarray:
+    if plan.colour:
+        grey = np.rint(arr[..., :3].astype(np.float32) @ _LUMA)
+        info = np.iinfo(base)
+        arr = np.clip(grey, info.min, info.max).astype(base)
+    else:
+        arr = np.array(arr, dtype=base, copy=True)
+    if plan.mask is not None:
+        np.bitwise_and(arr, plan.mask, out=arr)
+    if plan.invert:
+        arr = np.invert(arr) if plan.signed else (plan.max_stored - arr).astype(base)
+    if plan.dtype != base:
+        arr = arr.astype(np.float32) * np.float32(plan.slope) + np.float32(plan.intercept)
+    return arr
+
+
+def _frame_reader(layout: _Layout, plan: _Pixels) -> Callable[[int], np.ndarray]:
+    bits = _int_attr(layout.path, layout.ds, "BitsAllocated")
+    signed = _int_attr(layout.path, layout.ds, "PixelRepresentation", 0) == 1
+    base = np.dtype(f"{'i' if signed else 'u'}{max(bits, 8) // 8}")
+    expected = (layout.rows, layout.cols, 3) if plan.colour else (layout.rows, layout.cols)
+    decoder = get_decoder(layout.opts["transfer_syntax_uid"])
+
+    def read(i: int) -> np.ndarray:
+        try:
+            if layout.in_memory is not None:
+                arr = pixel_array(layout.in_memory, index=i)
+            else:
+                with open(layout.path, "rb") as f:
+                    f.seek(layout.value_offset)
+                    arr, _ = decoder.as_array(f, index=i, **layout.opts)
+        except OSError as exc:
+            raise _error(layout.path, f"cannot read frame {i} ({exc})") from None
+        except Exception as exc:  # decoder plug-ins raise assorted types on corrupt data
+            raise _error(
+                layout.path, f"frame {i} could not be decoded ({type(exc).__name__}: {exc})"
+            ) from None
+        if arr.shape != expected:
+            raise _error(layout.path, f"frame {i} decoded to shape {arr.shape}, expected {expected}")
+        return _postprocess(arr, plan, base)
+
+    return read
+
+
+def read_dicom_file(path: str, *, invert: bool | None, rescale: bool) -> Radiographs:
+    """Read one (single- or multi-frame) DICOM file as lazily decoded `Radiographs`."""
+    layout = _layout(path)
+    notes: list[str] = []
+    plan = _pixel_plan(layout, invert=invert, rescale=rescale, notes=notes)
+    return _assemble([layout], [plan], notes, series=False)
+
+
+def _assemble(
+    layouts: list[_Layout], plans: list[_Pixels], notes: list[str], *, series: bool
+) -> Radiographs:
+    first = layouts[0]
+    hints = geometry_hints(first.ds, notes)
+    readers = [_frame_reader(lay, plan) for lay, plan in zip(layouts, plans)]
+    starts = np.cumsum([0] + [lay.n_frames for lay in layouts])
+    n_total = int(starts[-1])
+    if len(layouts) == 1:
+        read = readers[0]
+    else:
+
+        def read(i: int) -> np.ndarray:
+            j = int(np.searchsorted(starts, i, side="right") - 1)
+            return readers[j](i - int(starts[j]))
+
+    frames = LazyFrames(
+        n_total,
+        (first.rows, first.cols),
+        plans[0].dtype,
+        read,
+        description=f"{len(layouts)} DICOM file(s), {hints.transfer_syntax}",
+    )
+    if hints.imager_pixel_spacing_mm is not None:
+        spacing, source = hints.imager_pixel_spacing_mm, "ImagerPixelSpacing"
+    elif hints.pixel_spacing_mm is not None:
+        spacing, source = hints.pixel_spacing_mm, "PixelSpacing"
+        notes.append("no ImagerPixelSpacing; pixel_spacing_mm is PixelSpacing (may be at the patient)")
+    else:
+        spacing, source = None, None
+    if series:
+        times, time_source = None, None
+    else:
+        times, time_source = frame_times(first.ds, first.n_frames, notes)
+    return Radiographs(
+        frames=frames,
+        pixel_spacing_mm=spacing,
+        pixel_spacing_source=source,
+        frame_time_s=times,
+        frame_time_source=time_source,
+        geometry_hints=hints,
+        paths=tuple(lay.path for lay in layouts),
+        inverted=plans[0].invert,
+        rescaled=plans[0].dtype.kind == "f",
+        notes=tuple(dict.fromkeys(notes)),
+    )
+
+
+def _series_key(layout: _Layout, natural: Any) -> tuple[Any, ...]:
+    number = layout.ds.get("InstanceNumber", None)
+    try:
+        number = int(number) if number not in (None, "") else None
+    except (TypeError, ValueError):
+        number = None
+    time = str(layout.ds.get("AcquisitionTime", "") or "")
+    return (number is None, number or 0, time == "", time, natural(os.path.basename(layout.path)))
+
+
+def read_dicom_series(
+    paths: list[str], *, invert: bool | None, rescale: bool, natural: Any
+) -> Radiographs:
+    """A folder's DICOM files as one sequence: sorted by InstanceNumber, then
+    AcquisitionTime, then file name (natural order); every file must match the first."""
+    layouts = sorted((_layout(p) for p in paths), key=lambda lay: _series_key(lay, natural))
+    notes: list[str] = []
+    plans = [_pixel_plan(lay, invert=invert, rescale=rescale, notes=notes) for lay in layouts]
+    first, plan0 = layouts[0], plans[0]
+    for lay, plan in zip(layouts[1:], plans[1:]):
+        if (lay.rows, lay.cols) != (first.rows, first.cols) or plan.dtype != plan0.dtype:
+            raise _error(
+                lay.path,
+                f"frames of {lay.rows} x {lay.cols} {plan.dtype} do not match the series' first "
+                f"file {os.path.basename(first.path)} ({first.rows} x {first.cols} {plan0.dtype})",
+            )
+    if len({lay.ds.get("ImagerPixelSpacing", None) and tuple(lay.ds.ImagerPixelSpacing) for lay in layouts}) > 1:
+        notes.append("ImagerPixelSpacing differs between files; the first file's value is used")
+    return _assemble(layouts, plans, notes, series=True)

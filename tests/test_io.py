@@ -1,0 +1,529 @@
+"""Tests of diffpose.io: DICOM writing/reading round trips, lazy frames, stacks and bad files.
+
+Every file is made in tmp_path at test time (or is one of the test files that ship inside the
+installed pydicom package, compared with pydicom's own decoding).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import Path
+
+import numpy as np
+import pydicom
+import pytest
+from PIL import Image
+from pydicom.data import get_testdata_file
+from pydicom.encaps import encapsulate
+
+from diffpose.io._dicom_write import TRANSFER_SYNTAXES, write_dicom
+from diffpose.io._frames import GeometryHints, LazyFrames, RadiographReadError
+from diffpose.io._radiographs import read_radiographs
+from diffpose.io._stack import natural_key, read_image_stack, write_png_stack
+
+LOSSLESS = ["explicit", "implicit", "rle", "jpeg-ls-lossless", "jpeg2000-lossless"]
+
+
+def _noise(shape, dtype=np.uint16, top=4095, seed=0):
+    return np.random.default_rng(seed).integers(0, top + 1, shape).astype(dtype)
+
+
+def _smooth(shape, dtype=np.uint16, top=4000):
+    t, h, w = shape
+    v, u = np.mgrid[0:h, 0:w]
+    out = [
+        (0.5 + 0.4 * np.sin(u / 9.0 + k) * np.cos(v / 13.0 - 0.3 * k)) * top for k in range(t)
+    ]
+    return np.rint(out).astype(dtype)
+
+
+def _testfile(name):
+    path = get_testdata_file(name, download=False)
+    if path is None:
+        pytest.skip(f"{name} does not ship with the installed pydicom")
+    return path
+
+
+# ---------------------------------------------------------------- write → read round trips
+
+
+@pytest.mark.parametrize("syntax", LOSSLESS)
+def test_lossless_round_trip_with_metadata(tmp_path, syntax):
+    frames = _noise((4, 48, 70))
+    path = write_dicom(
+        tmp_path / "cine.dcm",
+        frames,
+        pixel_spacing_mm=(0.2, 0.3),
+        frame_time_s=0.04,
+        sid_mm=1100.0,
+        sod_mm=780.5,
+        primary_angle_deg=12.5,
+        secondary_angle_deg=-7.0,
+        transfer_syntax=syntax,
+    )
+    r = read_radiographs(path)
+    assert isinstance(r.frames, LazyFrames)
+    assert r.frames.shape == (4, 48, 70) and r.frames.dtype == np.uint16
+    np.testing.assert_array_equal(np.asarray(r.frames), frames)
+    assert r.pixel_spacing_mm == pytest.approx((0.2, 0.3))
+    assert r.pixel_spacing_source == "ImagerPixelSpacing"
+    np.testing.assert_allclose(r.frame_time_s, [0.0, 0.04, 0.08, 0.12])
+    assert r.frame_time_source == "FrameTime"
+    h = r.geometry_hints
+    assert (h.sid_mm, h.sod_mm) == (1100.0, 780.5)
+    assert (h.primary_angle_deg, h.secondary_angle_deg) == (12.5, -7.0)
+    assert h.primary_angle_rad == pytest.approx(np.deg2rad(12.5))
+    assert h.modality == "XA" and h.photometric_interpretation == "MONOCHROME2"
+    assert h.transfer_syntax == TRANSFER_SYNTAXES[syntax].name
+    assert r.shape == (48, 70) and len(r) == 4 and not r.inverted and not r.rescaled
+
+
+def test_written_file_is_valid_multiframe_xa(tmp_path):
+    path = write_dicom(
+        tmp_path / "a.dcm", _noise((3, 8, 10)), pixel_spacing_mm=(0.2, 0.3), frame_time_s=0.1
+    )
+    ds = pydicom.dcmread(path)
+    assert ds.SOPClassUID == "1.2.840.10008.5.1.4.1.1.12.1"
+    assert ds.file_meta.MediaStorageSOPInstanceUID == ds.SOPInstanceUID
+    assert ds.StudyInstanceUID != ds.SeriesInstanceUID
+    assert ds.NumberOfFrames == 3 and ds.Modality == "XA"
+    # DICOM order is [row spacing, column spacing] = [dv, du]
+    assert [float(x) for x in ds.ImagerPixelSpacing] == [0.3, 0.2]
+    assert float(ds.FrameTime) == 100.0
+    assert ds.FrameIncrementPointer == 0x00181063
+    np.testing.assert_array_equal(ds.pixel_array, _noise((3, 8, 10)))
+
+
+def test_uint8_round_trip_and_single_frame(tmp_path):
+    frames = _noise((1, 20, 30), np.uint8, 255)
+    r = read_radiographs(write_dicom(tmp_path / "one.dcm", frames, transfer_syntax="rle"))
+    assert r.frames.dtype == np.uint8 and r.frames.shape == (1, 20, 30)
+    np.testing.assert_array_equal(r.frames[0], frames[0])
+
+
+def test_uneven_frame_times_use_frame_time_vector(tmp_path):
+    times = np.array([0.0, 0.033, 0.070, 0.101, 0.140]) + 5.0
+    path = write_dicom(tmp_path / "t.dcm", _noise((5, 4, 4)), frame_time_s=times)
+    assert pydicom.dcmread(path).FrameIncrementPointer == 0x00181065
+    r = read_radiographs(path)
+    assert r.frame_time_source == "FrameTimeVector"
+    np.testing.assert_allclose(r.frame_time_s, times - times[0], atol=1e-9)
+
+
+def test_missing_tags_are_none(tmp_path):
+    r = read_radiographs(write_dicom(tmp_path / "bare.dcm", _noise((2, 5, 6))))
+    assert r.pixel_spacing_mm is None and r.pixel_spacing_source is None
+    assert r.frame_time_s is None and r.frame_time_source is None
+    h = r.geometry_hints
+    for field in ("sid_mm", "sod_mm", "primary_angle_deg", "secondary_angle_deg",
+                  "imager_pixel_spacing_mm", "pixel_spacing_mm", "magnification_factor",
+                  "intensifier_size_mm", "model"):
+        assert getattr(h, field) is None, field
+    assert h.primary_angle_rad is None and h.secondary_angle_rad is None
+    assert GeometryHints().sid_mm is None
+
+
+def test_pixel_spacing_fallback_and_cine_rate(tmp_path):
+    path = write_dicom(
+        tmp_path / "ps.dcm", _noise((3, 5, 6)), extra_tags={"PixelSpacing": [0.5, 0.25], "CineRate": 25}
+    )
+    r = read_radiographs(path)
+    assert r.pixel_spacing_mm == (0.25, 0.5)  # (du, dv) from [row, column]
+    assert r.pixel_spacing_source == "PixelSpacing"
+    assert r.geometry_hints.imager_pixel_spacing_mm is None
+    assert any("PixelSpacing" in n for n in r.notes)
+    assert r.frame_time_source == "CineRate"
+    np.testing.assert_allclose(r.frame_time_s, [0.0, 0.04, 0.08])
+
+
+def test_bad_frame_time_vector_is_ignored_with_a_note(tmp_path):
+    path = write_dicom(tmp_path / "v.dcm", _noise((3, 4, 4)), extra_tags={"FrameTimeVector": [0, 40]})
+    r = read_radiographs(path)
+    assert r.frame_time_s is None
+    assert any("FrameTimeVector" in n for n in r.notes)
+
+
+def test_jpeg_ls_near_lossless_error_bound(tmp_path):
+    frames = _noise((3, 40, 50))
+    path = write_dicom(tmp_path / "n.dcm", frames, transfer_syntax="jpeg-ls", near_lossless_error=3)
+    out = np.asarray(read_radiographs(path).frames).astype(int)
+    err = np.abs(out - frames.astype(int))
+    assert err.max() <= 3 and err.max() > 0
+    assert pydicom.dcmread(path, stop_before_pixels=True).LossyImageCompression == "01"
+
+
+def test_jpeg2000_lossy_and_jpeg_baseline_are_close(tmp_path):
+    frames16 = _smooth((3, 64, 80))
+    out = np.asarray(read_radiographs(write_dicom(tmp_path / "j.dcm", frames16, transfer_syntax="jpeg2000")).frames)
+    rel = np.sqrt(np.mean((out.astype(float) - frames16) ** 2)) / frames16.std()
+    assert rel < 0.05
+    frames8 = _smooth((3, 64, 80), np.uint8, 250)
+    r = read_radiographs(write_dicom(tmp_path / "b.dcm", frames8, transfer_syntax="jpeg-baseline", jpeg_quality=95))
+    assert r.geometry_hints.transfer_syntax == "JPEG Baseline (Process 1)"
+    out8 = np.asarray(r.frames).astype(float)
+    assert out8.dtype == float and np.mean(np.abs(out8 - frames8)) < 2.0
+
+
+# ---------------------------------------------------------------- lazy frame access
+
+
+def test_lazy_indexing_matches_numpy(tmp_path):
+    frames = _noise((6, 9, 11))
+    lazy = read_radiographs(write_dicom(tmp_path / "l.dcm", frames, transfer_syntax="rle")).frames
+    assert len(lazy) == 6 and lazy.ndim == 3 and lazy.nbytes == frames.nbytes
+    np.testing.assert_array_equal(lazy[2], frames[2])
+    np.testing.assert_array_equal(lazy[-1], frames[-1])
+    np.testing.assert_array_equal(lazy[np.int64(3)], frames[3])
+    np.testing.assert_array_equal(lazy[1:5:2], frames[1:5:2])
+    np.testing.assert_array_equal(lazy[::-1], frames[::-1])
+    np.testing.assert_array_equal(lazy[[0, 5, 2]], frames[[0, 5, 2]])
+    mask = np.array([True, False, False, True, False, True])
+    np.testing.assert_array_equal(lazy[mask], frames[mask])
+    np.testing.assert_array_equal(lazy[2, 3:7, 1], frames[2, 3:7, 1])
+    np.testing.assert_array_equal(lazy[1:3, 0], frames[1:3, 0])
+    np.testing.assert_array_equal(lazy[...], frames)
+    assert lazy[4:2].shape == (0, 9, 11)
+    np.testing.assert_array_equal(np.stack(list(lazy)), frames)
+    np.testing.assert_array_equal(np.asarray(lazy, dtype=np.float32), frames.astype(np.float32))
+    first = lazy[0]
+    first[...] = 0  # returned arrays are independent copies
+    np.testing.assert_array_equal(lazy[0], frames[0])
+    with pytest.raises(IndexError, match="out of range"):
+        lazy[6]
+    with pytest.raises(IndexError, match="boolean frame mask"):
+        lazy[np.ones(3, bool)]
+    with pytest.raises(IndexError, match="can be indexed by an int"):
+        lazy[1.5]
+    with pytest.raises(IndexError, match="can be indexed by an int"):
+        lazy[True]
+
+
+def test_lazy_reads_touch_only_the_requested_frame(tmp_path, monkeypatch):
+    frames = _noise((5, 6, 7))
+    r = read_radiographs(write_dicom(tmp_path / "c.dcm", frames, transfer_syntax="jpeg-ls-lossless"))
+    # Corrupt frame 3 on disk: frames before it still decode, frame 3 names the file.
+    data = bytearray(Path(r.paths[0]).read_bytes())
+    ds = pydicom.dcmread(r.paths[0])
+    frag3 = pydicom.encaps.get_frame(ds.PixelData, 3, number_of_frames=5)
+    start = data.find(frag3)
+    data[start + 2 : start + 40] = b"\x00" * 38
+    Path(r.paths[0]).write_bytes(bytes(data))
+    np.testing.assert_array_equal(r.frames[4], frames[4])
+    np.testing.assert_array_equal(r.frames[:3], frames[:3])
+    with pytest.raises(RadiographReadError, match="frame 3 could not be decoded") as info:
+        r.frames[3]
+    assert info.value.path == os.fspath(r.paths[0])
+
+
+# ---------------------------------------------------------------- pixel conventions
+
+
+def _rewrite(path, **changes):
+    ds = pydicom.dcmread(path)
+    for key, value in changes.items():
+        setattr(ds, key, value)
+    ds.save_as(path)
+    return path
+
+
+def test_monochrome1_is_inverted_by_default(tmp_path):
+    frames = _noise((2, 5, 6), top=1023)
+    path = write_dicom(tmp_path / "m1.dcm", frames, photometric="MONOCHROME1", bits_stored=10)
+    r = read_radiographs(path)
+    assert r.inverted and any("MONOCHROME1" in n for n in r.notes)
+    np.testing.assert_array_equal(np.asarray(r.frames), 1023 - frames)
+    kept = read_radiographs(path, invert=False)
+    assert not kept.inverted
+    np.testing.assert_array_equal(np.asarray(kept.frames), frames)
+    m2 = read_radiographs(write_dicom(tmp_path / "m2.dcm", frames, bits_stored=10), invert=True)
+    np.testing.assert_array_equal(np.asarray(m2.frames), 1023 - frames)
+
+
+def test_rescale_slope_intercept(tmp_path):
+    frames = _noise((2, 4, 5))
+    path = write_dicom(tmp_path / "r.dcm", frames, extra_tags={"RescaleSlope": "0.5", "RescaleIntercept": "-100"})
+    r = read_radiographs(path)
+    assert r.rescaled and r.frames.dtype == np.float32
+    np.testing.assert_allclose(np.asarray(r.frames), frames * 0.5 - 100.0, rtol=1e-6)
+    raw = read_radiographs(path, rescale=False)
+    assert raw.frames.dtype == np.uint16 and not raw.rescaled
+    identity = write_dicom(tmp_path / "i.dcm", frames, extra_tags={"RescaleSlope": 1, "RescaleIntercept": 0})
+    assert read_radiographs(identity).frames.dtype == np.uint16
+
+
+def test_bits_stored_below_allocated_masks_high_bits(tmp_path):
+    frames = _noise((2, 4, 5), top=4095)
+    dirty = frames | np.uint16(0xA000)  # overlay bits above BitsStored
+    path = write_dicom(tmp_path / "b.dcm", dirty)
+    _rewrite(path, BitsStored=12, HighBit=11)
+    np.testing.assert_array_equal(np.asarray(read_radiographs(path).frames), frames)
+
+
+def test_signed_pixels(tmp_path):
+    signed = np.random.default_rng(3).integers(-2000, 2000, (2, 4, 5)).astype(np.int16)
+    path = write_dicom(tmp_path / "s.dcm", np.zeros((2, 4, 5), np.uint16))
+    ds = pydicom.dcmread(path)
+    ds.PixelRepresentation = 1
+    ds.BitsStored, ds.HighBit = 12, 11
+    ds.PixelData = signed.tobytes()
+    ds.save_as(path)
+    r = read_radiographs(path)
+    assert r.frames.dtype == np.int16
+    np.testing.assert_array_equal(np.asarray(r.frames), signed)
+
+
+def test_rgb_and_ybr_jpeg_frames_become_grey(tmp_path):
+    rgb = np.stack([_smooth((2, 32, 40), np.uint8, 250)[k] for k in range(2)])
+    colour = np.stack([rgb, np.roll(rgb, 5, axis=2), rgb // 2], axis=-1)  # (T, H, W, 3)
+    fragments = []
+    for frame in colour:
+        buf = io.BytesIO()
+        Image.fromarray(frame, "RGB").save(buf, format="JPEG", quality=95)
+        fragments.append(buf.getvalue())
+    path = write_dicom(tmp_path / "c.dcm", np.zeros((2, 32, 40), np.uint8))
+    ds = pydicom.dcmread(path)
+    ds.file_meta.TransferSyntaxUID = pydicom.uid.JPEGBaseline8Bit
+    ds.SamplesPerPixel, ds.PlanarConfiguration = 3, 0
+    ds.PhotometricInterpretation = "YBR_FULL_422"
+    ds.PixelData = encapsulate(fragments)
+    ds["PixelData"].VR = "OB"
+    ds["PixelData"].is_undefined_length = True
+    ds.save_as(path)
+    r = read_radiographs(path)
+    assert r.frames.dtype == np.uint8 and r.frames.shape == (2, 32, 40)
+    assert any("grey" in n for n in r.notes)
+    expected = colour.astype(float) @ np.array([0.299, 0.587, 0.114])
+    assert np.mean(np.abs(np.asarray(r.frames) - expected)) < 2.5
+
+
+# ---------------------------------------------------------------- files from pydicom's own test set
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "examples_ybr_color.dcm",  # 30-frame JPEG baseline YBR_FULL_422 (a real compressed cine)
+        "SC_rgb_rle_2frame.dcm",
+        "MR_small_RLE.dcm",
+        "MR_small_jpeg_ls_lossless.dcm",
+        "JPEG2000.dcm",
+        "JPGExtended.dcm",
+        "ExplVR_BigEnd.dcm",
+        "image_dfl.dcm",
+        "rtdose.dcm",
+    ],
+)
+def test_pydicom_test_files_match_pydicom(name):
+    path = _testfile(name)
+    ds = pydicom.dcmread(path)
+    expected = ds.pixel_array
+    n = int(ds.get("NumberOfFrames", 1) or 1)
+    if ds.SamplesPerPixel == 3:
+        expected = np.clip(np.rint(expected.astype(np.float32) @ np.float32([0.299, 0.587, 0.114])), 0, 255)
+    if n == 1:
+        expected = expected[None]
+    r = read_radiographs(path)
+    assert r.frames.shape == expected.shape
+    np.testing.assert_allclose(np.asarray(r.frames, dtype=float), expected.astype(float), atol=1.0)
+
+
+def test_jpeg_lossless_process14_if_shipped():
+    path = None
+    for name in ("JPEGLosslessP14SV1_1s_1f_8b.dcm", "SC_rgb_jpeg_lossless_gdcm.dcm", "JPEG-LL.dcm"):
+        path = get_testdata_file(name, download=False)
+        if path is not None:
+            break
+    if path is None:
+        pytest.skip("the installed pydicom ships no JPEG Lossless (process 14) test file")
+    ds = pydicom.dcmread(path)
+    r = read_radiographs(path)
+    assert r.frames.shape[-2:] == (ds.Rows, ds.Columns)
+
+
+def test_truncated_pydicom_file():
+    with pytest.raises(RadiographReadError, match="MR_truncated.dcm: .*truncated"):
+        read_radiographs(_testfile("MR_truncated.dcm"))
+
+
+# ---------------------------------------------------------------- bad files
+
+
+def test_truncated_native_and_compressed(tmp_path):
+    for syntax in ("explicit", "rle"):
+        path = write_dicom(tmp_path / f"{syntax}.dcm", _noise((3, 20, 20)), transfer_syntax=syntax)
+        data = path.read_bytes()
+        path.write_bytes(data[: len(data) - 300])
+        with pytest.raises(RadiographReadError, match=f"{syntax}.dcm: .*truncated"):
+            read_radiographs(path)
+
+
+def test_not_dicom_and_not_image(tmp_path):
+    text = tmp_path / "notes.txt"
+    text.write_text("not an image at all\n" * 20)
+    with pytest.raises(RadiographReadError, match="notes.txt: not a DICOM, PNG or TIFF"):
+        read_radiographs(text)
+    fake = tmp_path / "fake.dcm"
+    fake.write_bytes(b"\x00" * 50)
+    with pytest.raises(RadiographReadError, match="fake.dcm"):
+        read_radiographs(fake)
+    png = tmp_path / "broken.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 30)
+    with pytest.raises(RadiographReadError, match="broken.png"):
+        read_radiographs(png)
+    with pytest.raises(FileNotFoundError, match="missing.dcm"):
+        read_radiographs(tmp_path / "missing.dcm")
+
+
+def test_dicom_without_pixel_data(tmp_path):
+    path = write_dicom(tmp_path / "np.dcm", _noise((1, 4, 4)))
+    ds = pydicom.dcmread(path)
+    del ds.PixelData
+    ds.save_as(path)
+    with pytest.raises(RadiographReadError, match="np.dcm: DICOM file has no Pixel Data"):
+        read_radiographs(path)
+    assert issubclass(RadiographReadError, ValueError)
+
+
+def test_unsupported_photometric_and_transfer_syntax(tmp_path):
+    path = _rewrite(write_dicom(tmp_path / "p.dcm", _noise((1, 4, 4))), PhotometricInterpretation="PALETTE COLOR")
+    with pytest.raises(RadiographReadError, match="p.dcm: PhotometricInterpretation PALETTE COLOR"):
+        read_radiographs(path)
+    path = write_dicom(tmp_path / "u.dcm", _noise((1, 4, 4)), transfer_syntax="rle")
+    ds = pydicom.dcmread(path)
+    ds.file_meta.TransferSyntaxUID = "1.2.840.10008.1.2.4.100"  # MPEG2: no decoder
+    ds.save_as(path)
+    with pytest.raises(RadiographReadError, match="u.dcm: .*(not supported|install)"):
+        read_radiographs(path)
+
+
+def test_write_dicom_rejects_bad_input(tmp_path):
+    p = tmp_path / "x.dcm"
+    with pytest.raises(TypeError, match="uint8 or uint16"):
+        write_dicom(p, np.zeros((2, 4, 4), np.float32))
+    with pytest.raises(TypeError, match="uint8 or uint16"):
+        write_dicom(p, np.zeros((2, 4, 4), np.int16))
+    with pytest.raises(ValueError, match=r"\(T, H, W\)"):
+        write_dicom(p, np.zeros((4, 4), np.uint16))
+    with pytest.raises(ValueError, match="non-empty"):
+        write_dicom(p, np.zeros((0, 4, 4), np.uint16))
+    with pytest.raises(ValueError, match="unknown transfer_syntax"):
+        write_dicom(p, np.zeros((1, 4, 4), np.uint16), transfer_syntax="mpeg")
+    with pytest.raises(TypeError, match="8-bit"):
+        write_dicom(p, np.zeros((1, 4, 4), np.uint16), transfer_syntax="jpeg-baseline")
+    with pytest.raises(ValueError, match="needs more than 10 bits"):
+        write_dicom(p, np.full((1, 4, 4), 2000, np.uint16), bits_stored=10)
+    with pytest.raises(ValueError, match="pixel_spacing_mm"):
+        write_dicom(p, np.zeros((1, 4, 4), np.uint16), pixel_spacing_mm=(0.2, -1))
+    with pytest.raises(ValueError, match="strictly increasing"):
+        write_dicom(p, np.zeros((3, 4, 4), np.uint16), frame_time_s=[0, 0.1, 0.1])
+    with pytest.raises(ValueError, match=r"shape \(3,\)"):
+        write_dicom(p, np.zeros((3, 4, 4), np.uint16), frame_time_s=[0, 0.1])
+    with pytest.raises(ValueError, match="sid_mm"):
+        write_dicom(p, np.zeros((1, 4, 4), np.uint16), sid_mm=0)
+    with pytest.raises(ValueError, match="must not exceed"):
+        write_dicom(p, np.zeros((1, 4, 4), np.uint16), sid_mm=900, sod_mm=1000)
+    with pytest.raises(ValueError, match="photometric"):
+        write_dicom(p, np.zeros((1, 4, 4), np.uint16), photometric="RGB")
+    with pytest.raises(ValueError, match="not a DICOM keyword"):
+        write_dicom(p, np.zeros((1, 4, 4), np.uint16), extra_tags={"NoSuchTag": 1})
+    assert not p.exists()
+
+
+def test_write_dicom_from_lazy_frames(tmp_path):
+    frames = _noise((4, 10, 12))
+    src = read_radiographs(write_dicom(tmp_path / "a.dcm", frames, transfer_syntax="rle"))
+    for syntax in ("explicit", "jpeg-ls-lossless"):
+        out = write_dicom(tmp_path / f"b_{syntax}.dcm", src.frames, transfer_syntax=syntax)
+        np.testing.assert_array_equal(np.asarray(read_radiographs(out).frames), frames)
+
+
+# ---------------------------------------------------------------- series and image stacks
+
+
+def test_dicom_series_sorted_by_instance_number(tmp_path):
+    frames = _noise((4, 6, 7))
+    order = [2, 0, 3, 1]
+    for name, k in zip("abcd", order):
+        write_dicom(tmp_path / f"{name}.dcm", frames[k : k + 1], pixel_spacing_mm=(0.15, 0.15),
+                    sid_mm=1000, extra_tags={"InstanceNumber": k + 1})
+    (tmp_path / "readme.txt").write_text("ignored")
+    r = read_radiographs(tmp_path)
+    np.testing.assert_array_equal(np.asarray(r.frames), frames)
+    assert [os.path.basename(p) for p in r.paths] == ["b.dcm", "d.dcm", "a.dcm", "c.dcm"]
+    assert r.geometry_hints.sid_mm == 1000 and r.pixel_spacing_mm == (0.15, 0.15)
+    assert r.frame_time_s is None
+
+
+def test_dicom_series_with_mismatched_shape(tmp_path):
+    write_dicom(tmp_path / "a.dcm", _noise((1, 6, 7)), extra_tags={"InstanceNumber": 1})
+    write_dicom(tmp_path / "b.dcm", _noise((1, 6, 8)), extra_tags={"InstanceNumber": 2})
+    with pytest.raises(RadiographReadError, match="b.dcm: frames of 6 x 8"):
+        read_radiographs(tmp_path)
+
+
+@pytest.mark.parametrize("dtype,top", [(np.uint8, 255), (np.uint16, 65535)])
+def test_png_stack_round_trip_natural_order(tmp_path, dtype, top):
+    frames = _noise((12, 9, 10), dtype, top)
+    paths = write_png_stack(tmp_path / "png", frames)
+    assert len(paths) == 12
+    # Rename without zero padding: natural sort must still give frame order.
+    for i, p in enumerate(paths):
+        p.rename(p.with_name(f"img{i}.png"))
+    r = read_radiographs(tmp_path / "png")
+    assert r.frames.dtype == dtype
+    np.testing.assert_array_equal(np.asarray(r.frames), frames)
+    assert r.pixel_spacing_mm is None and r.frame_time_s is None
+    assert r.geometry_hints == GeometryHints()
+    g = read_radiographs(os.path.join(tmp_path, "png", "img1*.png"))
+    np.testing.assert_array_equal(np.asarray(g.frames), frames[[1, 10, 11]])
+    inv = read_radiographs(tmp_path / "png", invert=True)
+    np.testing.assert_array_equal(inv.frames[3], top - frames[3])
+
+
+def test_multipage_tiff_and_colour_png(tmp_path):
+    frames = _noise((5, 8, 9))
+    images = [Image.fromarray(f) for f in frames]
+    path = tmp_path / "cine.tif"
+    images[0].save(path, save_all=True, append_images=images[1:])
+    r = read_radiographs(path)
+    assert r.frames.shape == (5, 8, 9) and r.frames.dtype == np.uint16
+    np.testing.assert_array_equal(np.asarray(r.frames), frames)
+    np.testing.assert_array_equal(r.frames[-2], frames[-2])
+    rgb = np.random.default_rng(1).integers(0, 256, (8, 9, 3)).astype(np.uint8)
+    Image.fromarray(rgb, "RGB").save(tmp_path / "c.png")
+    c = read_radiographs(tmp_path / "c.png")
+    expected = np.rint(rgb.astype(np.float32) @ np.float32([0.299, 0.587, 0.114]))
+    np.testing.assert_array_equal(c.frames[0], expected.astype(np.uint8))
+    assert any("grey" in n for n in c.notes)
+
+
+def test_stack_errors(tmp_path):
+    d = tmp_path / "mixed"
+    write_png_stack(d, _noise((2, 6, 7), np.uint8, 255))
+    Image.fromarray(_noise((1, 6, 8), np.uint8, 255)[0]).save(d / "frame_00002.png")
+    with pytest.raises(RadiographReadError, match="frame_00002.png: image is 6 x 8"):
+        read_radiographs(d)
+    Image.fromarray(_noise((1, 6, 7), np.uint16)[0]).save(d / "frame_00002.png")
+    with pytest.raises(RadiographReadError, match="frame_00002.png"):
+        read_radiographs(d)
+    e = tmp_path / "both"
+    write_png_stack(e, _noise((1, 6, 7), np.uint8, 255))
+    write_dicom(e / "x.dcm", _noise((1, 6, 7)))
+    with pytest.raises(RadiographReadError, match="mixes DICOM"):
+        read_radiographs(e)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(RadiographReadError, match="empty: folder holds no files"):
+        read_radiographs(empty)
+    with pytest.raises(FileNotFoundError, match="matches no files"):
+        read_radiographs(tmp_path / "nothing*.png")
+    with pytest.raises(TypeError, match="uint8 or uint16"):
+        write_png_stack(tmp_path / "f", np.zeros((1, 3, 3), np.float32))
+    with pytest.raises(ValueError, match="needs at least one file"):
+        read_image_stack([])
+
+
+def test_natural_key():
+    names = ["f10.png", "f2.png", "F1.png", "f2b.png"]
+    assert sorted(names, key=natural_key) == ["F1.png", "f2.png", "f2b.png", "f10.png"]
