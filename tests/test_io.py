@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import os
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -214,6 +215,28 @@ def test_lazy_reads_touch_only_the_requested_frame(tmp_path, monkeypatch):
     with pytest.raises(RadiographReadError, match="frame 3 could not be decoded") as info:
         r.frames[3]
     assert info.value.path == os.fspath(r.paths[0])
+
+
+@pytest.mark.parametrize("syntax", ["explicit", "rle", "jpeg-ls-lossless"])
+def test_lazy_memory_cine_allocated_at_most_once(tmp_path, syntax):
+    frames = _smooth((40, 128, 160))
+    path = write_dicom(tmp_path / "m.dcm", frames, transfer_syntax=syntax)
+    del frames
+    r = read_radiographs(path)
+    cine = r.frames.nbytes
+    tracemalloc.start()
+    try:
+        for frame in r.frames:
+            assert frame.shape == (128, 160)
+        _, peak_iter = tracemalloc.get_traced_memory()
+        tracemalloc.reset_peak()
+        arr = np.asarray(r.frames)
+        _, peak_array = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert arr.shape == (40, 128, 160)
+    assert peak_iter < 0.25 * cine  # a few frames' worth, never the cine
+    assert peak_array < 1.4 * cine  # the result once, plus a few frames of scratch
 
 
 # ---------------------------------------------------------------- pixel conventions

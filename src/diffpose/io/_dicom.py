@@ -20,7 +20,13 @@ import pydicom
 import pydicom.errors
 from pydicom.dataset import Dataset
 from pydicom.pixels import as_pixel_options, get_decoder, pixel_array
-from pydicom.uid import UID, DeflatedExplicitVRLittleEndian
+from pydicom.uid import (
+    UID,
+    DeflatedExplicitVRLittleEndian,
+    JPEGLSLossless,
+    JPEGLSNearLossless,
+    RLELossless,
+)
 
 from ._frames import GeometryHints, LazyFrames, Radiographs, RadiographReadError
 
@@ -29,6 +35,13 @@ _FLOAT_PIXEL_DATA = (0x7FE00008, 0x7FE00009)
 _ITEM = 0xFFFEE000
 _SEQ_DELIM = 0xFFFEE0DD
 _UNDEFINED = 0xFFFFFFFF
+# pydicom tries plug-ins in a fixed order; these are several times faster for these syntaxes
+# (measured in benchmarks/bench_io.py). Any other installed plug-in is tried if one fails.
+_FAST_PLUGIN = {
+    JPEGLSLossless: "pyjpegls",
+    JPEGLSNearLossless: "pyjpegls",
+    RLELossless: "pylibjpeg",
+}
 _LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)  # ITU-R BT.601, as JPEG's Y
 
 
@@ -394,16 +407,28 @@ def _frame_reader(layout: _Layout, plan: _Pixels) -> Callable[[int], np.ndarray]
     signed = _int_attr(layout.path, layout.ds, "PixelRepresentation", 0) == 1
     base = np.dtype(f"{'i' if signed else 'u'}{max(bits, 8) // 8}")
     expected = (layout.rows, layout.cols, 3) if plan.colour else (layout.rows, layout.cols)
-    decoder = get_decoder(layout.opts["transfer_syntax_uid"])
+    tsyntax = layout.opts["transfer_syntax_uid"]
+    decoder = get_decoder(tsyntax)
+    preferred = _FAST_PLUGIN.get(tsyntax, "")
+    plugin = preferred if preferred in decoder.available_plugins else ""
+
+    def decode(i: int, plugin: str) -> np.ndarray:
+        if layout.in_memory is not None:
+            return pixel_array(layout.in_memory, index=i, decoding_plugin=plugin)
+        with open(layout.path, "rb") as f:
+            f.seek(layout.value_offset)
+            return decoder.as_array(f, index=i, decoding_plugin=plugin, **layout.opts)[0]
 
     def read(i: int) -> np.ndarray:
         try:
-            if layout.in_memory is not None:
-                arr = pixel_array(layout.in_memory, index=i)
-            else:
-                with open(layout.path, "rb") as f:
-                    f.seek(layout.value_offset)
-                    arr, _ = decoder.as_array(f, index=i, **layout.opts)
+            try:
+                arr = decode(i, plugin)
+            except OSError:
+                raise
+            except Exception:
+                if not plugin:
+                    raise
+                arr = decode(i, "")  # let every installed plug-in try
         except OSError as exc:
             raise _error(layout.path, f"cannot read frame {i} ({exc})") from None
         except Exception as exc:  # decoder plug-ins raise assorted types on corrupt data
