@@ -461,6 +461,33 @@ def test_write_dicom_from_lazy_frames(tmp_path):
         np.testing.assert_array_equal(np.asarray(read_radiographs(out).frames), frames)
 
 
+def test_bare_dataset_without_preamble_or_file_meta(tmp_path):
+    frames = _noise((2, 6, 7))
+    full = write_dicom(tmp_path / "full.dcm", frames, sid_mm=900, transfer_syntax="implicit")
+    data = full.read_bytes()
+    group_length = int(pydicom.dcmread(full).file_meta.FileMetaInformationGroupLength)
+    bare = tmp_path / "bare"  # no suffix, no preamble, no 'DICM', no file meta
+    bare.write_bytes(data[132 + 12 + group_length :])
+    r = read_radiographs(bare)
+    np.testing.assert_array_equal(np.asarray(r.frames), frames)
+    assert r.geometry_hints.sid_mm == 900
+    assert r.geometry_hints.transfer_syntax == "Implicit VR Little Endian"
+
+
+def test_nominal_geometry_from_tags(tmp_path):
+    r = read_radiographs(
+        write_dicom(tmp_path / "g.dcm", _noise((1, 30, 40)), pixel_spacing_mm=(0.2, 0.25), sid_mm=1000)
+    )
+    geom = r.nominal_geometry()
+    assert geom.shape == (30, 40)
+    np.testing.assert_allclose(geom.pixel_spacing_mm, [0.2, 0.25])
+    assert float(geom.sid_mm) == pytest.approx(1000.0)
+    np.testing.assert_allclose(geom.principal_point_px, [19.5, 14.5])
+    bare = read_radiographs(write_dicom(tmp_path / "n.dcm", _noise((1, 3, 4)), sid_mm=1000))
+    with pytest.raises(ValueError, match="n.dcm: no nominal geometry.*pixel_spacing_mm"):
+        bare.nominal_geometry()
+
+
 # ---------------------------------------------------------------- series and image stacks
 
 
@@ -471,6 +498,9 @@ def test_dicom_series_sorted_by_instance_number(tmp_path):
         write_dicom(tmp_path / f"{name}.dcm", frames[k : k + 1], pixel_spacing_mm=(0.15, 0.15),
                     sid_mm=1000, extra_tags={"InstanceNumber": k + 1})
     (tmp_path / "readme.txt").write_text("ignored")
+    ds = pydicom.dcmread(tmp_path / "a.dcm")
+    del ds.PixelData
+    ds.save_as(tmp_path / "DICOMDIR")  # a media index in the folder is not a frame
     r = read_radiographs(tmp_path)
     np.testing.assert_array_equal(np.asarray(r.frames), frames)
     assert [os.path.basename(p) for p in r.paths] == ["b.dcm", "d.dcm", "a.dcm", "c.dcm"]

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import struct
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -23,6 +24,9 @@ from pydicom.pixels import as_pixel_options, get_decoder, pixel_array
 from pydicom.uid import (
     UID,
     DeflatedExplicitVRLittleEndian,
+    ExplicitVRBigEndian,
+    ExplicitVRLittleEndian,
+    ImplicitVRLittleEndian,
     JPEGLSLossless,
     JPEGLSNearLossless,
     RLELossless,
@@ -124,18 +128,47 @@ def _walk_fragments(path: str, f: Any, file_size: int) -> tuple[list[int], list[
     return basic, offsets, lengths
 
 
+def _bare_dataset(f: Any) -> Dataset | None:
+    """A dataset without preamble and file meta, if `f` holds an image header; else None."""
+    f.seek(0)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # pydicom warns while probing non-DICOM bytes
+            ds = pydicom.dcmread(f, stop_before_pixels=True, force=True)
+    except Exception:
+        return None
+    if "Rows" not in ds or "Columns" not in ds or ds.original_encoding[0] is None:
+        return None
+    return ds
+
+
 def _layout(path: str) -> _Layout:
     """Parse a DICOM file up to its Pixel Data and work out how to read single frames."""
     file_size = os.path.getsize(path)
     with open(path, "rb") as f:
+        inferred = False
         try:
             ds = pydicom.dcmread(f, stop_before_pixels=True)
         except pydicom.errors.InvalidDicomError:
-            raise _error(path, "not a DICOM file (no 'DICM' marker and no DICOM header)") from None
+            # No preamble/'DICM': an old-style bare dataset is still readable if pydicom can
+            # parse an image header from it (it detects the VR and byte order itself).
+            ds = _bare_dataset(f)
+            if ds is None:
+                raise _error(path, "not a DICOM file (no 'DICM' marker and no DICOM header)") from None
+            inferred = True
         except Exception as exc:  # pydicom raises many types on corrupt headers
             raise _error(path, f"corrupt or truncated DICOM header ({exc})") from None
         meta = getattr(ds, "file_meta", None)
         tsyntax = None if meta is None else meta.get("TransferSyntaxUID", None)
+        if not tsyntax and inferred:
+            implicit, little = ds.original_encoding
+            tsyntax = (
+                ImplicitVRLittleEndian
+                if implicit
+                else (ExplicitVRLittleEndian if little else ExplicitVRBigEndian)
+            )
+            ds.file_meta = pydicom.dataset.FileMetaDataset()
+            ds.file_meta.TransferSyntaxUID = tsyntax
         if not tsyntax:
             raise _error(path, "DICOM file meta has no TransferSyntaxUID; cannot decode pixels")
         tsyntax = UID(tsyntax)

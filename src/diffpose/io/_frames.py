@@ -221,7 +221,7 @@ class LazyFrames:
         return out if dtype is None else out.astype(dtype, copy=False)
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class Radiographs:
     """A sequence of radiographs with the metadata the file holds.
 
@@ -265,3 +265,29 @@ class Radiographs:
     def shape(self) -> tuple[int, int]:
         """`(rows, cols)` of one frame, the order of `XrayGeometry.shape`."""
         return (int(self.frames.shape[1]), int(self.frames.shape[2]))
+
+    def nominal_geometry(self) -> Any:
+        """`XrayGeometry.from_sid(sid_mm, pixel_spacing_mm, shape)` from the file's tags.
+
+        A *nominal* geometry for a first look or a simulation from files: source on the
+        detector normal through the image centre, no distortion, SID as the scanner wrote it.
+        It is not a calibration (use `calibrate_cage` for measurements). Uses
+        `geometry_hints.sid_mm` and `pixel_spacing_mm` (whose `pixel_spacing_source` may be
+        PixelSpacing at the patient plane; check it).
+
+        Raises:
+            ValueError: the file has no DistanceSourceToDetector or no pixel spacing tag.
+        """
+        missing = []
+        if self.geometry_hints.sid_mm is None:
+            missing.append("DistanceSourceToDetector (sid_mm)")
+        if self.pixel_spacing_mm is None:
+            missing.append("ImagerPixelSpacing/PixelSpacing (pixel_spacing_mm)")
+        if missing:
+            raise ValueError(
+                f"{self.paths[0] if self.paths else 'radiographs'}: no nominal geometry, the "
+                f"file lacks {' and '.join(missing)}; calibrate instead or pass them yourself"
+            )
+        from ..geometry import XrayGeometry
+
+        return XrayGeometry.from_sid(self.geometry_hints.sid_mm, self.pixel_spacing_mm, self.shape)

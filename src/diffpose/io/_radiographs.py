@@ -99,7 +99,12 @@ def read_radiographs(
     raw = os.fspath(path)
     if os.path.isdir(raw):
         entries = sorted(os.listdir(raw), key=natural_key)
-        files = [os.path.join(raw, e) for e in entries if not e.startswith(".")]
+        # DICOMDIR is a media index (no pixels), never a frame of the series.
+        files = [
+            os.path.join(raw, e)
+            for e in entries
+            if not e.startswith(".") and e.upper() != "DICOMDIR"
+        ]
         files = [f for f in files if os.path.isfile(f)]
         if not files:
             raise RadiographReadError(raw, "folder holds no files")
