@@ -1,0 +1,633 @@
+"""`refine_calibration`: one geometry (and distortion) shared by many views of known targets.
+
+The unknowns are the intrinsic parameters of one pinhole geometry — focal lengths in pixels
+`(fu, fv) = (SID/du, SID/dv)`, principal point `(u0, v0)` — the coefficients of an optional
+distortion model, and one world-from-target `Pose` per view. The geometry's extrinsics (focal
+spot and detector orientation) are held where the starting geometry has them: with every target
+pose unknown they are a gauge (moving the camera and all targets together changes nothing), so
+the world frame *is* the starting geometry's frame. With `geometry=None` (planar targets) that
+frame is the camera's, OpenCV style: source at the origin, `u` along +x, `v` along +y, the
+viewing direction +z.
+
+Projection of target point `X` in view `i` (pixels `(u, v)` = (column, row), the centre of the
+top-left pixel at (0, 0)): `c = F (P_i X - s)` with `F` the rows `detector_u, detector_v,
+detector_normal` and `s` the source; normalised coordinates `x = c_x/c_z, y = c_y/c_z`; then
+
+- Brown–Conrady (OpenCV convention, in normalised coordinates): `(u, v) = (u0, v0) + (fu, fv) ⊙
+  distort(x, y)`;
+- image intensifier (in pixels): `(u, v) = distort((u0, v0) + (fu, fv) ⊙ (x, y))`;
+- none: `(u, v) = (u0, v0) + (fu, fv) ⊙ (x, y)` (`project`).
+
+The Jacobian is built dense (`jax.jacfwd`): fine up to ~50 views × ~100 points (a 10⁴ × 300
+matrix); the per-view pose blocks are independent, so a larger problem would call for a
+Schur-complement solve, which is not implemented.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+from ..geometry import Pose, XrayGeometry
+from ..geometry._distortion import BrownConrady, IntensifierDistortion
+from ._linear import geometry_from_parts
+from ._zhang import (
+    extrinsics_from_homography,
+    intrinsics_from_homographies,
+    plane_homographies,
+    radial_from_views,
+)
+
+MAD_TO_SIGMA = 1.4826
+PLANAR_TOLERANCE = 1e-6
+MIN_POINTS_PER_VIEW = 4
+INTRINSIC_NAMES = ("focal_u_px", "focal_v_px", "principal_point_u_px", "principal_point_v_px")
+GROUPS = {"focal": ("focal_u_px", "focal_v_px"),
+          "principal_point": ("principal_point_u_px", "principal_point_v_px"),
+          "centre": ("centre_u_px", "centre_v_px")}
+
+
+class MultiViewCalibration(eqx.Module):
+    """The result of [`refine_calibration`][diffpose.calibrate.refine_calibration].
+
+    Views are indexed `0…V-1` and points `0…N-1` within a view (ragged views are padded; padded
+    points are neither visible nor used).
+
+    - `geometry`: the refined `XrayGeometry` (extrinsics held, see the module notes; for an
+      optical camera the source is the camera centre and `sid_mm = fu du`).
+    - `distortion`: the fitted distortion model (same class and structure as the start), or None.
+    - `poses`: batched `Pose (V,)`, world-from-target of each view (target units, mm).
+    - `initial_geometry`, `initial_distortion`: the starting point (Zhang's closed form or the
+      given geometry).
+    - `residuals_px (V, N, 2)`: predicted minus observed (distorted) pixels; NaN where unseen.
+    - `visible`, `used`, `outliers (V, N)`: seen; entered the final fit; residual distance above
+      `outlier_threshold_px = max(5 σ_rob, 3 σ̂)` with `σ_rob = 1.4826 MAD` of the residual
+      components (a duplicated or swapped marker shows up here).
+    - `rms_px`: RMS residual distance over the used points; `sigma_px`: `σ̂ = sqrt(Σr² / (2N −
+      p))`, the centroid noise per image axis implied, with `p` all optimised parameters
+      (intrinsics, distortion and `6V` pose parameters).
+    - `covariance (P, P)`: `σ̂² (JᵀJ)⁻¹` restricted to the intrinsic and distortion parameters
+      `parameter_names` (marginal over the poses; rows and columns of fixed parameters are 0;
+      with `aspect` fixed, `focal_v_px` moves with `focal_u_px`).
+    - `pose_covariance (V, 6, 6)`: marginal covariance of each view's pose increment
+      `(δω world-frame rotation vector, δt)`, as `Pose.retract`.
+    - `converged`, `num_steps`, `in_front` (every seen point in front of the source).
+    """
+
+    geometry: XrayGeometry
+    distortion: object
+    poses: Pose
+    initial_geometry: XrayGeometry
+    initial_distortion: object
+    residuals_px: jnp.ndarray
+    visible: jnp.ndarray
+    used: jnp.ndarray
+    outliers: jnp.ndarray
+    outlier_threshold_px: jnp.ndarray
+    rms_px: jnp.ndarray
+    sigma_px: jnp.ndarray
+    covariance: jnp.ndarray
+    pose_covariance: jnp.ndarray
+    converged: jnp.ndarray
+    num_steps: jnp.ndarray
+    in_front: jnp.ndarray
+    parameter_names: tuple[str, ...] = eqx.field(static=True)
+    optimised: tuple[bool, ...] = eqx.field(static=True)
+    aspect_fixed: bool = eqx.field(static=True, default=False)
+    pixel_spacing_known: bool = eqx.field(static=True, default=True)
+
+    @property
+    def num_views(self) -> int:
+        return int(self.residuals_px.shape[0])
+
+    @property
+    def values(self) -> dict[str, float]:
+        """Fitted intrinsic and distortion parameters by name."""
+        g = self.geometry
+        vals = list(np.asarray(g.focal_length_px(), np.float64)) + \
+            list(np.asarray(g.principal_point_px, np.float64))
+        if self.distortion is not None:
+            vals += list(np.asarray(self.distortion.to_vector(), np.float64))
+        return dict(zip(self.parameter_names, (float(v) for v in vals), strict=True))
+
+    @property
+    def standard_errors(self) -> dict[str, float]:
+        """One standard error per parameter name (0 for fixed ones)."""
+        se = np.sqrt(np.clip(np.diag(np.asarray(self.covariance, np.float64)), 0, None))
+        return dict(zip(self.parameter_names, (float(v) for v in se), strict=True))
+
+    @property
+    def residual_distance_px(self) -> jnp.ndarray:
+        return jnp.sqrt(jnp.sum(self.residuals_px**2, axis=-1))
+
+    def per_view_rms_px(self) -> np.ndarray:
+        """RMS residual distance of each view's used points `(V,)`."""
+        d2 = np.sum(np.asarray(self.residuals_px, np.float64) ** 2, axis=-1)
+        u = np.asarray(self.used)
+        return np.sqrt(np.sum(np.where(u, d2, 0.0), axis=1) / np.maximum(u.sum(axis=1), 1))
+
+    def camera_matrix(self) -> np.ndarray:
+        """OpenCV's `K (3,3)`: `[[fu, 0, u0], [0, fv, v0], [0, 0, 1]]`, pixels."""
+        v = self.values
+        return np.array([[v["focal_u_px"], 0.0, v["principal_point_u_px"]],
+                         [0.0, v["focal_v_px"], v["principal_point_v_px"]], [0.0, 0.0, 1.0]])
+
+    def report(self) -> str:
+        """A readable summary: parameters ± one standard error, RMS, per-view RMS, outliers."""
+        vals, se = self.values, self.standard_errors
+        used = np.asarray(self.used)
+        p = sum(self.optimised) - (1 if self.aspect_fixed and self.optimised[0] else 0) + \
+            6 * self.num_views
+        lines = [
+            ("diffpose multi-view calibration (pixels (u, v), top-left pixel centre at (0, 0); "
+             "distortion: " + ("none" if self.distortion is None else
+                               f"{type(self.distortion).__name__}, "
+                               f"{self.distortion.coordinates} coordinates") + ")"),
+            f"  views             {self.num_views}, {int(used.sum())} points used of "
+            f"{int(np.asarray(self.visible).sum())} seen",
+            (f"  solver            {'converged' if bool(self.converged) else 'NOT CONVERGED'} "
+             f"in {int(self.num_steps)} Levenberg-Marquardt steps"),
+            (f"  RMS residual      {float(self.rms_px):.4g} px  (sigma = "
+             f"{float(self.sigma_px):.4g} px per axis, {2 * int(used.sum()) - p} degrees of "
+             "freedom)"),
+        ]
+        for name, opt in zip(self.parameter_names, self.optimised, strict=True):
+            tag = f"+/- {se[name]:.3g}" if opt else "(fixed)"
+            if name == "focal_v_px" and self.aspect_fixed and opt:
+                tag += " (aspect fixed)"
+            lines.append(f"  {name:<18}{vals[name]:.6g} {tag}")
+        g = self.geometry
+        lines.append(f"  SID               {float(g.sid_mm):.6g} mm with pixel spacing "
+                     f"({', '.join(f'{x:.6g}' for x in np.asarray(g.pixel_spacing_mm))}) mm"
+                     + ("" if self.pixel_spacing_known else " (nominal: du as given, so SID is "
+                        "fu in units of du)"))
+        pv = self.per_view_rms_px()
+        lines.append("  per-view RMS px   " + ", ".join(f"{x:.3g}" for x in pv))
+        out = np.argwhere(np.asarray(self.outliers))
+        dist = np.asarray(self.residual_distance_px, np.float64)
+        thr = float(self.outlier_threshold_px)
+        if len(out):
+            items = ", ".join(f"view {i} point {j} ({dist[i, j]:.3g} px"
+                              f"{'' if used[i, j] else ', rejected'})" for i, j in out[:20])
+            more = f" and {len(out) - 20} more" if len(out) > 20 else ""
+            lines.append(f"  outliers          {len(out)} above {thr:.3g} px: {items}{more} "
+                         "(duplicated or swapped markers?)")
+        else:
+            lines.append(f"  outliers          none above {thr:.3g} px")
+        return "\n".join(lines)
+
+
+# --- inputs --------------------------------------------------------------------------------------
+def _views(targets, observations, mask):
+    """Padded `(V, N, 3)` targets, `(V, N, 2)` pixels and `(V, N)` visibility."""
+    if isinstance(observations, (list, tuple)):
+        obs = [np.asarray(o, np.float64) for o in observations]
+    else:
+        o = np.asarray(observations, np.float64)
+        if o.ndim == 2:
+            o = o[None]
+        if o.ndim != 3 or o.shape[-1] != 2:
+            raise ValueError("refine_calibration: observations must be (views, n, 2) pixels or a "
+                             f"list of (n_i, 2) arrays; got shape {o.shape}.")
+        obs = list(o)
+    num_views = len(obs)
+    if num_views == 0:
+        raise ValueError("refine_calibration: no views given.")
+    if isinstance(targets, (list, tuple)):
+        tgt = [np.asarray(t, np.float64) for t in targets]
+    else:
+        t = np.asarray(targets, np.float64)
+        tgt = [t] * num_views if t.ndim == 2 else list(t)
+    if len(tgt) != num_views:
+        raise ValueError(f"refine_calibration: {len(tgt)} target arrays for {num_views} views; "
+                         "pass one (n, 3) target shared by all views or one per view.")
+    for i, (t, o) in enumerate(zip(tgt, obs, strict=True)):
+        if t.ndim != 2 or t.shape[1] != 3:
+            raise ValueError(f"refine_calibration: targets of view {i} must be (n, 3) mm; got "
+                             f"{t.shape}.")
+        if o.ndim != 2 or o.shape[1] != 2:
+            raise ValueError(f"refine_calibration: observations of view {i} must be (n, 2) "
+                             f"pixels; got {o.shape}.")
+        if len(t) != len(o):
+            raise ValueError(f"refine_calibration: view {i} has {len(o)} observed points for "
+                             f"{len(t)} target points; they must correspond one to one (NaN "
+                             "pixels for points not seen).")
+        if not np.all(np.isfinite(t)):
+            raise ValueError(f"refine_calibration: the target points of view {i} contain NaN or "
+                             "inf; target coordinates must be known (mark unseen points by NaN "
+                             "pixels or the mask instead).")
+    n = max(len(t) for t in tgt)
+    pts = np.zeros((num_views, n, 3))
+    px = np.zeros((num_views, n, 2))
+    vis = np.zeros((num_views, n), bool)
+    for i, (t, o) in enumerate(zip(tgt, obs, strict=True)):
+        pts[i, : len(t)] = t
+        ok = np.all(np.isfinite(o), axis=1)
+        px[i, : len(o)] = np.where(ok[:, None], o, 0.0)
+        vis[i, : len(o)] = ok
+    if mask is not None:
+        if isinstance(mask, (list, tuple)):
+            m = [np.asarray(x) for x in mask]
+        else:
+            m = list(np.asarray(mask).reshape(num_views, -1)) if np.ndim(mask) >= 1 else None
+        if m is None or len(m) != num_views:
+            raise ValueError("refine_calibration: mask must be (views, n) booleans (True = seen).")
+        for i, mi in enumerate(m):
+            if mi.shape != (len(tgt[i]),) or mi.dtype != np.bool_:
+                raise ValueError(f"refine_calibration: mask of view {i} must be ({len(tgt[i])},) "
+                                 f"booleans; got {mi.shape} {mi.dtype}.")
+            vis[i, : len(mi)] &= mi
+    counts = vis.sum(axis=1)
+    for i, c in enumerate(counts):
+        if c < MIN_POINTS_PER_VIEW:
+            raise ValueError(f"refine_calibration: view {i} has {c} seen points; each view needs at "
+                             f"least {MIN_POINTS_PER_VIEW} to fix its target pose (drop the view).")
+    return pts, px, vis
+
+
+def _plane(points):
+    """`(centroid, axes (3,3) rows e1 e2 n, right-handed, thickness ratio)` of points `(k,3)`."""
+    c = points.mean(axis=0)
+    _, sv, vt = np.linalg.svd(points - c, full_matrices=False)
+    axes = vt.copy()
+    if np.linalg.det(axes) < 0:
+        axes[2] = -axes[2]
+    ratio = sv[2] / sv[0] if sv[0] > 0 else 0.0
+    return c, axes, ratio
+
+
+def _names(distortion):
+    return INTRINSIC_NAMES + (tuple(distortion.parameter_names) if distortion is not None else ())
+
+
+def _selection(names, free, fixed, theta0):
+    """The map `θ = θ0 + M y` from the optimised `y` to all intrinsic parameters `θ`."""
+    valid = set(names) | {g for g, members in GROUPS.items() if set(members) <= set(names)}
+    valid.add("aspect")
+
+    def expand(items, what):
+        items = (items,) if isinstance(items, str) else tuple(items)
+        out = set()
+        for it in items:
+            if it not in valid:
+                raise ValueError(f"refine_calibration: unknown parameter {it!r} in {what}; the "
+                                 f"options are {sorted(valid)}.")
+            out |= set(GROUPS.get(it, (it,)))
+        return out
+
+    free_set = set(names) if free is None else expand(free, "free")
+    fixed_set = expand(fixed, "fixed")
+    tie_aspect = "aspect" in fixed_set
+    opt = [n for n in names if n in free_set and n not in fixed_set]
+    if tie_aspect and "focal_v_px" in opt:
+        opt.remove("focal_v_px")
+    cols = []
+    for n in opt:
+        col = np.zeros(len(names))
+        col[names.index(n)] = 1.0
+        if n == "focal_u_px" and tie_aspect:
+            col[names.index("focal_v_px")] = theta0[1] / theta0[0]
+        cols.append(col)
+    m = np.column_stack(cols) if cols else np.zeros((len(names), 0))
+    return m, tuple(opt), tie_aspect
+
+
+# --- model ---------------------------------------------------------------------------------------
+class _Problem(eqx.Module):
+    source: jnp.ndarray
+    frame: jnp.ndarray
+    theta0: jnp.ndarray
+    select: jnp.ndarray
+    poses0: Pose
+    points: jnp.ndarray
+    pixels: jnp.ndarray
+    weights: jnp.ndarray
+    distortion: object
+    num_intrinsic: int = eqx.field(static=True)
+
+
+def _unpack(y, pb: _Problem):
+    theta = pb.theta0 + pb.select @ y[: pb.num_intrinsic]
+    poses = pb.poses0.retract(y[pb.num_intrinsic:].reshape(-1, 6))
+    dist = None if pb.distortion is None else pb.distortion.with_vector(theta[4:])
+    return theta, poses, dist
+
+
+def _predict(theta, poses, dist, pb: _Problem):
+    world = poses.apply(pb.points)  # (V, N, 3)
+    c = jnp.einsum("ij,vnj->vni", pb.frame, world - pb.source)
+    z = c[..., 2]
+    valid = z > 1e-9
+    z = jnp.where(valid, z, 1.0)
+    xy = c[..., :2] / z[..., None]
+    f, pp = theta[0:2], theta[2:4]
+    if dist is None:
+        uv = pp + f * xy
+    elif isinstance(dist, BrownConrady):
+        uv = pp + f * dist.distort(xy)
+    else:
+        uv = dist.distort(pp + f * xy)
+    return uv, valid
+
+
+def _residuals(y, args):
+    pb, scale = args
+    theta, poses, dist = _unpack(y * scale, pb)
+    uv, _ = _predict(theta, poses, dist, pb)
+    return ((uv - pb.pixels) * pb.weights[..., None]).reshape(-1)
+
+
+@eqx.filter_jit
+def _solve(pb: _Problem, solver, max_steps):
+    p = pb.select.shape[1] + 6 * pb.points.shape[0]
+    ones = jnp.ones(p, pb.points.dtype)
+    y0 = jnp.zeros(p, pb.points.dtype)
+    jac = jax.jacfwd(_residuals)(y0, (pb, ones))
+    norms = jnp.sqrt(jnp.sum(jac**2, axis=0))
+    scale = jnp.where(norms > 0, 1.0 / norms, 1.0)
+    sol = optx.least_squares(_residuals, solver, y0, args=(pb, scale), max_steps=max_steps,
+                             throw=False)
+    y = sol.value * scale
+    return y, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+
+
+@eqx.filter_jit
+def _linearise(y, pb: _Problem):
+    ones = jnp.ones(y.shape, y.dtype)
+    res = _residuals(y, (pb, ones))
+    jac = jax.jacfwd(_residuals)(y, (pb, ones))
+    theta, poses, dist = _unpack(y, pb)
+    uv, valid = _predict(theta, poses, dist, pb)
+    return res, jac, uv, valid, theta, poses
+
+
+# --- initialisation -----------------------------------------------------------------------------
+def _undistorted(px, vis, k, dist):
+    """Pixels with the starting distortion removed (ideal pinhole pixels)."""
+    if dist is None:
+        return px
+    f, pp = np.array([k[0, 0], k[1, 1]]), np.array([k[0, 2], k[1, 2]])
+    out = np.asarray(dist.undistort_pixels(jnp.asarray(px), f, pp), np.float64)
+    return np.where(np.isfinite(out), out, px)
+
+
+def _zhang_start(pts, px, vis, shape, distortion, fit_radial):
+    """Camera matrix, camera-from-target poses and the distortion start for planar views."""
+    planes, uvs, frames = [], [], []
+    for i in range(len(pts)):
+        p = pts[i][vis[i]]
+        c, axes, _ = _plane(p)
+        planes.append((p - c) @ axes[:2].T)
+        uvs.append(px[i][vis[i]])
+        frames.append((c, axes))
+    hs, conds = plane_homographies(planes, uvs)
+    for i, c in enumerate(conds):
+        if c < 1e-10 or not np.all(np.isfinite(hs[i])):
+            raise ValueError(f"refine_calibration: the seen points of view {i} do not determine a "
+                             "homography (collinear points); drop the view or mark more points.")
+    k = intrinsics_from_homographies(hs, shape)
+    centred = False
+    if k is None:
+        k = intrinsics_from_homographies(hs, shape, fixed_principal_point=True)
+        centred = True
+    if k is None or not np.all(np.isfinite(k)):
+        raise ValueError("refine_calibration: the planar views do not determine the focal length "
+                         "(the target planes are all parallel to the image, or the homographies "
+                         "are inconsistent); add views with the target tilted by 10-45 degrees.")
+    cam_poses = []
+    for (c, axes), h in zip(frames, hs, strict=True):
+        rp, tp = extrinsics_from_homography(k, h)
+        r = rp @ axes
+        cam_poses.append((r, tp - r @ c, rp, tp))
+    dist = distortion
+    if fit_radial and isinstance(distortion, BrownConrady):
+        k12 = radial_from_views(k, planes, uvs, [(rp, tp) for *_, rp, tp in cam_poses])
+        dist = distortion.with_vector(distortion.to_vector().at[0].set(k12[0]).at[1].set(k12[1]))
+    return k, [(r, t) for r, t, *_ in cam_poses], dist, centred
+
+
+def _pnp_start(pts, px, vis, k, distortion):
+    import cv2
+
+    und = _undistorted(px, vis, k, distortion)
+    poses = []
+    for i in range(len(pts)):
+        obj = np.ascontiguousarray(pts[i][vis[i]], np.float64)
+        img = np.ascontiguousarray(und[i][vis[i]], np.float64)
+        ok, rvec, tvec = cv2.solvePnP(obj, img, k, None, flags=cv2.SOLVEPNP_SQPNP)
+        if not ok:
+            raise ValueError(f"refine_calibration: no starting pose found for view {i}.")
+        ok, rvec, tvec = cv2.solvePnP(obj, img, k, None, rvec, tvec, useExtrinsicGuess=True,
+                                      flags=cv2.SOLVEPNP_ITERATIVE)
+        r, _ = cv2.Rodrigues(rvec)
+        poses.append((r, tvec.ravel()))
+    return poses
+
+
+def _outliers(dist, comps, used, sigma):
+    c = comps[used].ravel()
+    sigma_rob = MAD_TO_SIGMA * np.median(np.abs(c - np.median(c)))
+    threshold = max(5.0 * sigma_rob, 3.0 * sigma, 1e-6)
+    return np.where(np.isfinite(dist), dist > threshold, False), threshold
+
+
+def default_solver():
+    # Damped normal equations by Cholesky: with the Jacobi scaling they are well conditioned in
+    # float64, and on this problem size far faster than the default QR path.
+    return optx.LevenbergMarquardt(rtol=1e-10, atol=1e-10,
+                                   linear_solver=lx.Normal(lx.Cholesky()))
+
+
+# --- entry point --------------------------------------------------------------------------------
+def refine_calibration(geometry: XrayGeometry | None, targets, observations, *, distortion=None,
+                       free=None, fixed=(), mask=None, shape=None, pixel_spacing_mm=1.0,
+                       reject_outliers: bool = False, solver=None, max_steps: int = 200
+                       ) -> MultiViewCalibration:
+    """Refine one geometry (and distortion) shared by many views of known targets.
+
+    Each view `i` shows a known target (a two-plane cage, a planar grid or chessboard, a 3D
+    cube: any points known in their own frame, mm) at an unknown pose `P_i` (world-from-target).
+    All parameters are estimated together by Levenberg–Marquardt (optimistix, one jitted,
+    Jacobi-scaled solve) on the reprojection error in pixels; with isotropic Gaussian centroid
+    noise that is the maximum-likelihood estimate.
+
+    **Parameters** (names for `free` / `fixed`): `focal_u_px`, `focal_v_px` (group `focal`:
+    `SID/du`, `SID/dv`), `principal_point_u_px`, `principal_point_v_px` (group
+    `principal_point`), the distortion model's names (`k1, k2, k3, p1, p2` for
+    [`BrownConrady`][diffpose.geometry.BrownConrady]; `centre_u_px, centre_v_px` (group
+    `centre`), `k1…`, `s1…`, `p1, p2` for
+    [`IntensifierDistortion`][diffpose.geometry.IntensifierDistortion]), and `aspect`: in
+    `fixed` it holds `fv/fu` at its starting value (square pixels when that is 1). A parameter
+    is optimised when it is in `free` (`None`: all) and not in `fixed`; fixed ones keep their
+    starting value. Skew is always zero. The per-view poses are always free.
+
+    **Starting point.** With a `geometry`, its intrinsics and `distortion` are the start and each
+    view's pose comes from OpenCV's SQPnP on the undistorted pixels. With `geometry=None` the
+    targets must be planar (Zhang 1998): homography per view, zero-skew intrinsics from them
+    (principal point at the image centre if only one view or parallel views), extrinsics from
+    `K⁻¹H`, and (Brown–Conrady with `k1, k2` free and zero) Zhang's linear `k1, k2`.
+
+    **Units and frames.** World = the starting geometry's frame (see the module notes); with
+    `geometry=None`, the camera frame (OpenCV's) with source at the origin and the detector at
+    `z = SID`. A camera matrix in pixels leaves the physical pixel size unknown: the result uses
+    `du = pixel_spacing_mm` (default 1.0, so `sid_mm` is `fu` in pixels — the convention of
+    [`geometry_from_camera_matrix`][diffpose.calibrate.geometry_from_camera_matrix]) and
+    `dv = du fu/fv`. With a `geometry`, its `du` is kept and `pixel_spacing_mm` is not used.
+    Target coordinates set the length unit of the poses.
+
+    Inputs:
+
+    - `targets`: `(n, 3)` shared by all views, `(V, n, 3)`, or a list of `(n_i, 3)`; finite.
+    - `observations`: `(V, n, 2)` or a list of `(n_i, 2)` distorted (raw) pixels; NaN = not seen.
+    - `mask`: optional `(V, n)` booleans (list of `(n_i,)` for ragged views), False = not seen.
+    - `distortion`: `None`, a `BrownConrady` or an `IntensifierDistortion` (its values are the
+      start; its structure — how many coefficients — is kept).
+    - `shape (rows, cols)`: the image size; required with `geometry=None`.
+    - `reject_outliers`: refit without the points flagged as outliers (up to 3 passes).
+
+    Preconditions (a `ValueError` says which one fails): at least 4 seen points per view, more
+    residuals than parameters, planar targets when `geometry=None`, at least two views at
+    different tilts of a planar target when the focal length or principal point is free (a single
+    plane has no depth to fix them), no NaN in targets, and a well-conditioned problem at the
+    solution (parameters that the data do not determine are named).
+
+    Returns a [`MultiViewCalibration`][diffpose.calibrate.MultiViewCalibration]: geometry,
+    fitted distortion, per-view poses, per-point residuals, RMS, covariance `σ̂² (JᵀJ)⁻¹` with
+    `σ̂² = Σr²/(2N − p)` over all `p` optimised parameters (poses included), outlier flags, and a
+    `report()`.
+    """
+    if distortion is not None and not isinstance(distortion, (BrownConrady,
+                                                              IntensifierDistortion)):
+        raise TypeError("refine_calibration: distortion must be None, a BrownConrady or an "
+                        f"IntensifierDistortion; got {type(distortion).__name__}.")
+    pts, px, vis = _views(targets, observations, mask)
+    num_views = len(pts)
+    planar = all(_plane(pts[i][vis[i]])[2] < PLANAR_TOLERANCE for i in range(num_views))
+
+    if geometry is None:
+        if shape is None:
+            raise ValueError("refine_calibration: with geometry=None pass shape=(rows, cols), the "
+                             "image size (the principal point starts at its centre).")
+        shape = tuple(int(s) for s in shape)
+        if not planar:
+            raise ValueError("refine_calibration: geometry=None needs planar targets (Zhang's "
+                             "homography initialisation); for a 3D target pass a starting "
+                             "geometry, e.g. from calibrate_cage.")
+        du = float(np.asarray(pixel_spacing_mm, np.float64))
+        if not (np.isfinite(du) and du > 0):
+            raise ValueError(f"refine_calibration: pixel_spacing_mm must be positive; got "
+                             f"{pixel_spacing_mm!r}.")
+        zero = distortion is not None and isinstance(distortion, BrownConrady) and \
+            float(distortion.k1) == 0 and float(distortion.k2) == 0
+        k, cam_poses, dist0, centred = _zhang_start(pts, px, vis, shape, distortion, zero)
+        source, frame = np.zeros(3), np.eye(3)
+    else:
+        if not isinstance(geometry, XrayGeometry):
+            raise TypeError("refine_calibration: geometry must be an XrayGeometry or None; got "
+                            f"{type(geometry).__name__}.")
+        shape = geometry.shape
+        du = float(geometry.pixel_spacing_mm[0])
+        source = np.asarray(geometry.source_mm, np.float64)
+        frame = np.asarray(geometry.detector_frame(), np.float64)
+        if np.linalg.det(frame) < 0:
+            raise ValueError("refine_calibration: the geometry's detector axes are mirrored "
+                             "(u × v points away from the detector); flip detector_v first.")
+        fu, fv = np.asarray(geometry.focal_length_px(), np.float64)
+        u0, v0 = np.asarray(geometry.principal_point_px, np.float64)
+        k = np.array([[fu, 0, u0], [0, fv, v0], [0, 0, 1.0]])
+        dist0 = distortion
+        centred = False
+        cam_poses = _pnp_start(pts, px, vis, k, dist0)
+
+    names = _names(dist0)
+    theta0 = np.concatenate([[k[0, 0], k[1, 1], k[0, 2], k[1, 2]],
+                             np.asarray(dist0.to_vector(), np.float64) if dist0 is not None
+                             else np.zeros(0)])
+    select, opt_names, tie_aspect = _selection(names, free, fixed, theta0)
+    if planar and num_views == 1 and {"focal_u_px", "principal_point_u_px",
+                                      "principal_point_v_px"} & set(opt_names):
+        raise ValueError("refine_calibration: one view of a planar target (all points coplanar) "
+                         "cannot determine the focal length and principal point together: the "
+                         "method needs depth. Add views at different tilts, use a 3D target, or "
+                         "fix 'principal_point'.")
+    if planar and centred and {"principal_point_u_px", "principal_point_v_px"} & set(opt_names):
+        raise ValueError("refine_calibration: the planar views do not determine the principal "
+                         "point (the target planes are parallel in every view); add views at "
+                         "different tilts or fix 'principal_point'.")
+    # World-from-target poses: c = F (X_w - s) and c = R_c X_t + t_c.
+    rot = np.stack([frame.T @ r for r, _ in cam_poses])
+    trans = np.stack([frame.T @ t + source for _, t in cam_poses])
+    poses0 = Pose.from_matrix(np.concatenate([np.concatenate([rot, trans[:, :, None]], axis=2),
+                                              np.tile([[[0, 0, 0, 1.0]]], (num_views, 1, 1))],
+                                             axis=1))
+    solver = default_solver() if solver is None else solver
+    used = vis.copy()
+    initial = (geometry_from_parts(source, frame, k[0, 0] * du, k[:2, 2],
+                                   (du, du * k[0, 0] / k[1, 1]), shape), dist0)
+    for _pass in range(4 if reject_outliers else 1):
+        num_params = select.shape[1] + 6 * num_views
+        n_used = int(used.sum())
+        if 2 * n_used <= num_params:
+            raise ValueError(f"refine_calibration: {n_used} seen points give {2 * n_used} "
+                             f"residuals for {num_params} parameters ({select.shape[1]} "
+                             f"intrinsic + 6 per view); more points are needed than parameters.")
+        pb = _Problem(jnp.asarray(source), jnp.asarray(frame), jnp.asarray(theta0),
+                      jnp.asarray(select), poses0, jnp.asarray(pts), jnp.asarray(px),
+                      jnp.asarray(used, jnp.float64), dist0, select.shape[1])
+        y, ok, steps = _solve(pb, solver, max_steps)
+        res, jac, uv, valid, theta, poses = _linearise(y, pb)
+        res, jac = np.asarray(res), np.asarray(jac)
+        dof = 2 * n_used - num_params
+        sigma = float(np.sqrt(np.sum(res**2) / dof))
+        comps = np.asarray(uv) - px
+        comps = np.where(vis[..., None], comps, np.nan)
+        distance = np.sqrt(np.sum(comps**2, axis=-1))
+        outliers, threshold = _outliers(distance, comps, used, sigma)
+        if not reject_outliers or not np.any(outliers & used):
+            break
+        used = used & ~outliers
+        for i, c in enumerate(used.sum(axis=1)):
+            if c < MIN_POINTS_PER_VIEW:
+                raise ValueError(f"refine_calibration: after rejecting outliers view {i} has {c} "
+                                 "points left; it cannot be fitted (check its correspondences).")
+    # Covariance over all optimised parameters, conditioning checked in the scaled problem.
+    jtj = jac.T @ jac
+    d = np.sqrt(np.diag(jtj))
+    d = np.where(d > 0, d, 1.0)
+    scaled = jtj / np.outer(d, d)
+    ev = np.linalg.eigvalsh(scaled)
+    if not ev[0] > 1e-12 * ev[-1]:
+        _, vecs = np.linalg.eigh(scaled)
+        weak = np.argsort(-np.abs(vecs[: select.shape[1], 0]))[:3]
+        involved = [opt_names[j] for j in weak if j < len(opt_names)]
+        raise ValueError("refine_calibration: the data do not determine all parameters (the "
+                         "Jacobian is rank deficient); the weakest combination involves "
+                         f"{involved}. Fix some of them or add views with more tilt and depth.")
+    cov_y = sigma**2 * np.linalg.inv(scaled) / np.outer(d, d)
+    q = select.shape[1]
+    cov_theta = select @ cov_y[:q, :q] @ select.T
+    pose_cov = np.stack([cov_y[q + 6 * i: q + 6 * i + 6, q + 6 * i: q + 6 * i + 6]
+                         for i in range(num_views)])
+    theta = np.asarray(theta, np.float64)
+    dist = None if dist0 is None else dist0.with_vector(jnp.asarray(theta[4:]))
+    fu, fv = theta[0], theta[1]
+    sid = fu * du
+    geometry_out = geometry_from_parts(source, frame, sid, theta[2:4], (du, sid / fv), shape)
+    residuals = np.where(vis[..., None], comps, np.nan)
+    rms = float(np.sqrt(np.nanmean(np.sum(residuals[used] ** 2, axis=-1))))
+    return MultiViewCalibration(
+        geometry=geometry_out, distortion=dist, poses=poses, initial_geometry=initial[0],
+        initial_distortion=initial[1], residuals_px=jnp.asarray(residuals),
+        visible=jnp.asarray(vis), used=jnp.asarray(used), outliers=jnp.asarray(outliers),
+        outlier_threshold_px=jnp.asarray(threshold), rms_px=jnp.asarray(rms),
+        sigma_px=jnp.asarray(sigma), covariance=jnp.asarray(cov_theta),
+        pose_covariance=jnp.asarray(pose_cov), converged=jnp.asarray(bool(ok)),
+        num_steps=jnp.asarray(int(steps)), in_front=jnp.asarray(bool(np.all(
+            np.asarray(valid) | ~vis))), parameter_names=names,
+        optimised=tuple(n in opt_names or (n == "focal_v_px" and tie_aspect and "focal_u_px"
+                                           in opt_names) for n in names),
+        aspect_fixed=tie_aspect, pixel_spacing_known=geometry is not None)

@@ -1,0 +1,290 @@
+"""Image distortion models, applied to pixel coordinates *outside* `XrayGeometry`.
+
+`XrayGeometry` is an ideal pinhole (point source, flat detector). A real detector adds a
+smooth displacement of the image points; here it is a separate model with two directions:
+
+- `distort`: ideal (pinhole) coordinates → where the point is actually recorded;
+- `undistort`: recorded coordinates → ideal ones (an iterative inverse, fixed iteration count,
+  so it is jit-able and vmap-able).
+
+**Order of operations.** To use measured pixels with the rest of diffpose, *correct the
+distortion first*, then the ideal geometry applies:
+`project(geometry, X)` predicts the ideal pixel, `distort` that to compare with a raw
+measurement, or `undistort` the raw measurement and compare with `project` directly.
+
+Two models:
+
+- [`BrownConrady`][diffpose.geometry.BrownConrady]: radial–tangential lens distortion in
+  **normalised camera coordinates** `x = (u - cx)/fx`, `y = (v - cy)/fy`, exactly OpenCV's
+  `projectPoints` formula with coefficients `(k1, k2, p1, p2, k3)` (OpenCV's order in its
+  `distCoeffs`; the constructor here takes them by name). For optical cameras and planar
+  calibration data from other toolboxes.
+- [`IntensifierDistortion`][diffpose.geometry.IntensifierDistortion]: an X-ray image
+  intensifier's pincushion (radial polynomial) and S-distortion (a rotation that grows with
+  radius, from the Earth's and stray magnetic fields acting on the electron optics, thesis
+  §1.3.1), optionally with Brown's decentering terms, about a distortion centre in **pixels**,
+  with the radius normalised by a stated `radius_px`. It maps pixels to pixels and needs no
+  camera intrinsics.
+
+Both are `eqx.Module` pytrees of arrays (the coefficients are leaves, so they can be fitted and
+differentiated); `parameter_names`, `to_vector` and `with_vector` give the flat parameter view
+the calibration solvers use. Gradients are finite everywhere, including at the centre `r = 0`.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+NEWTON_STEPS = 20
+
+
+def _as_float(x):
+    a = jnp.asarray(x)
+    return a if jnp.issubdtype(a.dtype, jnp.floating) else a.astype(jnp.result_type(float))
+
+
+def _newton_inverse(forward, target, steps: int, tol):
+    """Solve `forward(x) = target` per point `(…,2)` by Newton from `x = target`.
+
+    A fixed number of steps (jit/vmap-able). Points where the final mismatch exceeds `tol`
+    (no inverse nearby: beyond the fold of a strongly distorting model) become NaN.
+    """
+    target = jnp.asarray(target)
+    flat = target.reshape(-1, 2)
+
+    def one(t):
+        jac = jax.jacfwd(forward)
+
+        def step(x, _):
+            f = forward(x) - t
+            j = jac(x)
+            det = j[0, 0] * j[1, 1] - j[0, 1] * j[1, 0]
+            ok = jnp.abs(det) > 1e-300
+            det_safe = jnp.where(ok, det, 1.0)
+            dx = jnp.stack([j[1, 1] * f[0] - j[0, 1] * f[1],
+                            -j[1, 0] * f[0] + j[0, 0] * f[1]]) / det_safe
+            dx = jnp.where(ok & jnp.all(jnp.isfinite(dx)), dx, 0.0)
+            return x - dx, None
+
+        x, _ = jax.lax.scan(step, t, None, length=steps)
+        good = jnp.all(jnp.abs(forward(x) - t) <= tol * (1.0 + jnp.abs(t)))
+        return jnp.where(good, x, jnp.nan)
+
+    return jax.vmap(one)(flat).reshape(target.shape)
+
+
+def _tol(dtype):
+    return 1e-10 if dtype == jnp.float64 else 1e-4
+
+
+class BrownConrady(eqx.Module):
+    """Brown–Conrady radial–tangential distortion in OpenCV's convention.
+
+    On normalised camera coordinates `(x, y)` (`x = (u - cx)/fx`, `y = (v - cy)/fy`, with the
+    pixel convention `(u, v)` = (column, row), top-left pixel centre at (0, 0)):
+
+    $$r^2 = x^2 + y^2,\\quad \\rho = 1 + k_1 r^2 + k_2 r^4 + k_3 r^6$$
+    $$x_d = x\\rho + 2p_1xy + p_2(r^2 + 2x^2),\\quad y_d = y\\rho + p_1(r^2 + 2y^2) + 2p_2xy$$
+
+    which is `cv2.projectPoints` with `distCoeffs = (k1, k2, p1, p2, k3)` (note OpenCV's order).
+    The distorted pixel is `(cx + fx x_d, cy + fy y_d)`. Coefficients are scalars (leaves).
+    """
+
+    k1: jnp.ndarray
+    k2: jnp.ndarray
+    k3: jnp.ndarray
+    p1: jnp.ndarray
+    p2: jnp.ndarray
+
+    parameter_names = ("k1", "k2", "k3", "p1", "p2")
+    coordinates = "normalised"
+
+    def __init__(self, k1=0.0, k2=0.0, k3=0.0, p1=0.0, p2=0.0):
+        vals = [_as_float(v) for v in (k1, k2, k3, p1, p2)]
+        dtype = jnp.result_type(*vals)
+        for name, v in zip(self.parameter_names, vals, strict=True):
+            if v.shape != ():
+                raise ValueError(f"BrownConrady: {name} must be a scalar; got shape {v.shape}.")
+        self.k1, self.k2, self.k3, self.p1, self.p2 = (v.astype(dtype) for v in vals)
+
+    @classmethod
+    def from_opencv(cls, dist_coeffs) -> BrownConrady:
+        """From OpenCV's `distCoeffs` `(k1, k2, p1, p2[, k3])`; longer vectors must have zero
+        rational/thin-prism terms (not modelled)."""
+        d = np.asarray(dist_coeffs, np.float64).ravel()
+        if d.size < 4:
+            raise ValueError(f"BrownConrady.from_opencv: need at least (k1, k2, p1, p2); got "
+                             f"{d.size} coefficients.")
+        if d.size > 5 and np.any(d[5:] != 0):
+            raise ValueError("BrownConrady.from_opencv: coefficients after k3 (rational k4-k6, "
+                             "thin prism, tilt) are not modelled; they must be zero.")
+        k3 = d[4] if d.size > 4 else 0.0
+        return cls(k1=d[0], k2=d[1], k3=k3, p1=d[2], p2=d[3])
+
+    def to_opencv(self) -> np.ndarray:
+        """OpenCV's `distCoeffs` `(k1, k2, p1, p2, k3)`."""
+        return np.array([float(self.k1), float(self.k2), float(self.p1), float(self.p2),
+                         float(self.k3)])
+
+    def to_vector(self) -> jnp.ndarray:
+        return jnp.stack([self.k1, self.k2, self.k3, self.p1, self.p2])
+
+    def with_vector(self, vector) -> BrownConrady:
+        v = jnp.asarray(vector)
+        return BrownConrady(v[0], v[1], v[2], v[3], v[4])
+
+    def distort(self, normalised) -> jnp.ndarray:
+        """Ideal normalised coordinates `(…,2)` → distorted normalised coordinates `(…,2)`."""
+        p = jnp.asarray(normalised)
+        x, y = p[..., 0], p[..., 1]
+        r2 = x * x + y * y
+        rho = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3))
+        xd = x * rho + 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x)
+        yd = y * rho + self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y
+        return jnp.stack([xd, yd], axis=-1)
+
+    def undistort(self, distorted, steps: int = NEWTON_STEPS) -> jnp.ndarray:
+        """Distorted normalised coordinates `(…,2)` → ideal ones, by `steps` Newton iterations.
+
+        Converges quadratically wherever the model is locally invertible; points with no
+        inverse within reach (beyond the radius where the radial map folds back) come back NaN.
+        """
+        d = jnp.asarray(distorted)
+        return _newton_inverse(self.distort, d, steps, _tol(d.dtype))
+
+    # pixels -----------------------------------------------------------------------------------
+    def distort_projection(self, ideal_px, focal_px, principal_point_px) -> jnp.ndarray:
+        """Ideal pixels `(…,2)` of a camera with `focal_px (fx, fy)` and principal point →
+        distorted pixels (normalise, `distort`, back to pixels)."""
+        f, c = jnp.asarray(focal_px), jnp.asarray(principal_point_px)
+        return c + f * self.distort((jnp.asarray(ideal_px) - c) / f)
+
+    def undistort_pixels(self, distorted_px, focal_px, principal_point_px,
+                         steps: int = NEWTON_STEPS) -> jnp.ndarray:
+        """Distorted pixels `(…,2)` → ideal pixels of the same camera."""
+        f, c = jnp.asarray(focal_px), jnp.asarray(principal_point_px)
+        return c + f * self.undistort((jnp.asarray(distorted_px) - c) / f, steps)
+
+
+def _safe_norm(q):
+    r2 = jnp.sum(q * q, axis=-1)
+    pos = r2 > 0
+    return r2, jnp.where(pos, jnp.sqrt(jnp.where(pos, r2, 1.0)), 0.0)
+
+
+class IntensifierDistortion(eqx.Module):
+    """X-ray image-intensifier distortion: pincushion, S-distortion and decentering, in pixels.
+
+    About the distortion centre `centre_px (2,)` with radius normalised by `radius_px` (a
+    scalar, typically half the field of view in pixels; not a fitted parameter), the ideal pixel
+    `p` maps to the recorded pixel
+
+    $$q = (p - c)/R,\\ r = |q|,\\ \\rho = 1 + \\sum_i k_i r^{2i},\\ \\theta = \\sum_j s_j r^j$$
+    $$p_d = c + R\\,[\\mathrm{Rot}(\\theta)\\,\\rho\\,q + t(q)]$$
+
+    with `t(q)` Brown's decentering term `(2 p1 x y + p2 (r² + 2x²), p1 (r² + 2y²) + 2 p2 x y)`.
+    `k1 > 0` is pincushion (the usual XRII distortion: the convex input screen magnifies the
+    rim); `θ(r)` is the S-distortion, a rotation about the centre that grows with radius
+    (radians, positive from +u towards +v). A rotation or scale that is constant over the
+    field is not distortion (it belongs to the pinhole geometry), so `θ` has no constant term
+    and `ρ` no linear one. Coefficient vectors `k (nk,)`, `s (ns,)`, `p (2,)` may be empty
+    (`nk = ns = 0`, no tangential terms): their lengths are the model's static structure.
+
+    Why this model rather than a general 2D polynomial displacement field: its parameters are
+    the physical ones, it is separable from the pinhole geometry (no gauge to fix), and with a
+    handful of coefficients it extrapolates smoothly to the circular field edge where grid
+    beads are missing; a degree-d polynomial needs (d+1)(d+2) coefficients, absorbs a
+    homography of the grid and oscillates outside the beads. Local, non-smooth distortions
+    (a dented input screen) are not modelled; the fit's residual report shows them.
+    """
+
+    centre_px: jnp.ndarray
+    radius_px: jnp.ndarray
+    k: jnp.ndarray
+    s: jnp.ndarray
+    p: jnp.ndarray
+
+    coordinates = "pixels"
+
+    def __init__(self, centre_px, radius_px, k=(), s=(), p=None):
+        c = _as_float(centre_px)
+        r = _as_float(radius_px)
+        k, s = _as_float(jnp.asarray(k).reshape(-1)), _as_float(jnp.asarray(s).reshape(-1))
+        p = jnp.zeros(0) if p is None else _as_float(jnp.asarray(p).reshape(-1))
+        dtype = jnp.result_type(c, r, k, s, p)
+        if c.shape != (2,):
+            raise ValueError(f"IntensifierDistortion: centre_px must be (u, v); got shape "
+                             f"{c.shape}.")
+        if r.shape != ():
+            raise ValueError("IntensifierDistortion: radius_px must be a scalar.")
+        if p.shape not in ((0,), (2,)):
+            raise ValueError("IntensifierDistortion: p must be None or (p1, p2).")
+        if not isinstance(r, jax.core.Tracer) and not float(r) > 0:
+            raise ValueError(f"IntensifierDistortion: radius_px must be positive; got {float(r)}.")
+        self.centre_px, self.radius_px = c.astype(dtype), r.astype(dtype)
+        self.k, self.s, self.p = k.astype(dtype), s.astype(dtype), p.astype(dtype)
+
+    @classmethod
+    def identity(cls, centre_px, radius_px, radial_terms: int = 2, s_terms: int = 2,
+                 tangential: bool = False) -> IntensifierDistortion:
+        """A zero-distortion model with the given structure (the fit's starting point)."""
+        for name, n in (("radial_terms", radial_terms), ("s_terms", s_terms)):
+            if int(n) != n or n < 0:
+                raise ValueError(f"IntensifierDistortion.identity: {name} must be a "
+                                 f"non-negative integer; got {n!r}.")
+        return cls(centre_px, radius_px, np.zeros(int(radial_terms)), np.zeros(int(s_terms)),
+                   np.zeros(2) if tangential else None)
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        return (("centre_u_px", "centre_v_px")
+                + tuple(f"k{i + 1}" for i in range(self.k.shape[0]))
+                + tuple(f"s{j + 1}" for j in range(self.s.shape[0]))
+                + (("p1", "p2") if self.p.shape[0] else ()))
+
+    def to_vector(self) -> jnp.ndarray:
+        return jnp.concatenate([self.centre_px, self.k, self.s, self.p])
+
+    def with_vector(self, vector) -> IntensifierDistortion:
+        v = jnp.asarray(vector)
+        nk, ns = self.k.shape[0], self.s.shape[0]
+        return IntensifierDistortion(v[0:2], self.radius_px, v[2:2 + nk],
+                                     v[2 + nk:2 + nk + ns],
+                                     v[2 + nk + ns:] if self.p.shape[0] else None)
+
+    def distort(self, pixels) -> jnp.ndarray:
+        """Ideal pixels `(…,2)` → recorded (distorted) pixels `(…,2)`."""
+        px = jnp.asarray(pixels)
+        q = (px - self.centre_px) / self.radius_px
+        r2, r = _safe_norm(q)
+        rho = 1.0 + jnp.polyval(jnp.concatenate([self.k[::-1], jnp.zeros(1, q.dtype)]), r2) \
+            if self.k.shape[0] else jnp.ones_like(r2)
+        theta = jnp.polyval(jnp.concatenate([self.s[::-1], jnp.zeros(1, q.dtype)]), r) \
+            if self.s.shape[0] else jnp.zeros_like(r)
+        c, sn = jnp.cos(theta), jnp.sin(theta)
+        x, y = q[..., 0] * rho, q[..., 1] * rho
+        xd, yd = c * x - sn * y, sn * x + c * y
+        if self.p.shape[0]:
+            p1, p2 = self.p[0], self.p[1]
+            qx, qy = q[..., 0], q[..., 1]
+            xd = xd + 2.0 * p1 * qx * qy + p2 * (r2 + 2.0 * qx * qx)
+            yd = yd + p1 * (r2 + 2.0 * qy * qy) + 2.0 * p2 * qx * qy
+        return self.centre_px + self.radius_px * jnp.stack([xd, yd], axis=-1)
+
+    def undistort(self, pixels, steps: int = NEWTON_STEPS) -> jnp.ndarray:
+        """Recorded pixels `(…,2)` → ideal pixels, by `steps` Newton iterations (NaN where the
+        model has no inverse within reach)."""
+        px = jnp.asarray(pixels)
+        return _newton_inverse(self.distort, px, steps, _tol(px.dtype))
+
+    def distort_projection(self, ideal_px, focal_px=None, principal_point_px=None):
+        """Same as `distort` (the intensifier acts on pixels; the intrinsics are not used)."""
+        return self.distort(ideal_px)
+
+    def undistort_pixels(self, distorted_px, focal_px=None, principal_point_px=None,
+                         steps: int = NEWTON_STEPS):
+        """Same as `undistort`."""
+        return self.undistort(distorted_px, steps)
