@@ -1,0 +1,322 @@
+"""diffpose.simulate radiograph renderer: bead physics, noise, detector effects, truth."""
+
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+
+import diffpose as dp
+from diffpose.simulate import knee_flexion_sequence
+from diffpose.simulate._distortion import IntensifierDistortion
+from diffpose.simulate._radiograph import (BeadTruth, ImagingParams, Renderer, SceneBody,
+                                           render_frames)
+
+GEOM = dp.XrayGeometry.from_sid(1100.0, 0.2, (200, 240))
+# Noise-free-friendly settings: flat background, no scatter, no PSF, no motion.
+CLEAN = ImagingParams(background="flat", scatter_fraction=0.0, psf_sigma_px=0.0,
+                      exposure_s=0.0, bit_depth=16, response="linear")
+
+
+def single_bead(uv, depth=750.0, radius=0.5, geometry=GEOM, name="bead"):
+    """A one-bead SceneBody whose centre projects to pixel `uv` at `depth` mm."""
+    g = geometry
+    pp = np.asarray(g.principal_point_px)
+    f = np.asarray(g.focal_length_px())
+    xyz = np.array([(uv[0] - pp[0]) / f[0] * depth, (uv[1] - pp[1]) / f[1] * depth, depth])
+    return SceneBody(name, xyz[None], radius, dp.Pose.identity())
+
+
+def centroid(weights, origin=(0, 0)):
+    vv, uu = np.mgrid[0:weights.shape[0], 0:weights.shape[1]]
+    w = weights / weights.sum()
+    return np.array([(uu * w).sum() + origin[0], (vv * w).sum() + origin[1]])
+
+
+def absorption(r: Renderer, k=0):
+    """1 - I / I_background of the noise-free expected image (flat background only)."""
+    e = r.expected(k).astype(np.float64)
+    return 1.0 - e / r._gain
+
+
+# --- bead physics ----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("radius", [0.4, 0.8, 1.6])
+def test_integrated_attenuation_is_proportional_to_volume(radius):
+    mu = 0.005  # weak: -ln(mean exp(-mu c)) = mu * mean(c) to 1e-3
+    body = dataclasses.replace(single_bead((120.3, 99.7), radius=radius), mu_per_mm=mu)
+    r = Renderer(GEOM, [body], CLEAN)
+    att = -np.log(r.expected(0).astype(np.float64) / r._gain)
+    depth = 750.0
+    mm_per_px = depth / float(np.mean(np.asarray(GEOM.focal_length_px())))
+    volume = att.sum() * mm_per_px ** 2 / mu
+    np.testing.assert_allclose(volume, 4.0 / 3.0 * np.pi * radius ** 3, rtol=5e-3)
+
+
+@pytest.mark.parametrize("ss", [5, 8])
+def test_noise_free_centroid_is_projected_centre(ss):
+    rng = np.random.default_rng(3)
+    params = dataclasses.replace(CLEAN, supersample=ss)
+    errs = []
+    for _ in range(12):
+        uv = rng.uniform([40, 40], [200, 160])
+        r = Renderer(GEOM, [single_bead(uv)], params)
+        w = absorption(r)
+        errs.append(centroid(w) - r.truth["bead"].centres_px[0, 0])
+        np.testing.assert_allclose(r.truth["bead"].centres_px[0, 0], uv, atol=1e-9)
+    assert np.max(np.abs(errs)) < 0.01
+
+
+def test_centroid_with_psf_and_saturating_tantalum():
+    # The PSF and an opaque bead keep the shadow symmetric: the centroid stays exact.
+    params = dataclasses.replace(CLEAN, psf_sigma_px=0.8)
+    for uv in ((60.25, 70.6), (181.9, 150.45)):
+        r = Renderer(GEOM, [single_bead(uv)], params)
+        w = absorption(r)
+        assert w.max() > 0.5  # high contrast tantalum bead
+        np.testing.assert_allclose(centroid(w), uv, atol=0.01)
+
+
+def test_magnified_radius_and_size():
+    r = Renderer(GEOM, [single_bead((120, 100), radius=0.5)], CLEAN)
+    expected_r = 0.5 * 1100.0 / 750.0 / 0.2
+    np.testing.assert_allclose(r.truth["bead"].radius_px[0, 0], expected_r, rtol=1e-9)
+    w = absorption(r)
+    area = (w > 0).sum()  # pixels touched by the shadow disc
+    assert np.pi * (expected_r - 1) ** 2 < area < np.pi * (expected_r + 1.5) ** 2
+
+
+def test_overlapping_beads_multiply_transmission():
+    a = single_bead((100.0, 100.0), name="a")
+    b = single_bead((101.5, 100.0), name="b", depth=760.0)
+    r_ab = Renderer(GEOM, [a, b], CLEAN)
+    ta = 1 - absorption(Renderer(GEOM, [a], CLEAN))
+    tb = 1 - absorption(Renderer(GEOM, [b], CLEAN))
+    np.testing.assert_allclose(1 - absorption(r_ab), ta * tb, atol=1e-5)
+    assert r_ab.truth["a"].overlapped[0, 0] and r_ab.truth["b"].overlapped[0, 0]
+
+
+# --- detector response -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("polarity", ["bright", "dark"])
+@pytest.mark.parametrize("response", ["linear", "log"])
+def test_polarity(polarity, response):
+    params = dataclasses.replace(CLEAN, polarity=polarity, response=response, bit_depth=12,
+                                 electronic_noise=0.0, photons_per_pixel=1e6)
+    frames, truth = render_frames(GEOM, [single_bead((120.0, 100.0))], params)
+    img = frames[0].astype(float)
+    bead, bg = img[100, 120], np.median(img)
+    if polarity == "bright":
+        assert bead > bg + 500
+    else:
+        assert bead < bg - 500
+
+
+@pytest.mark.parametrize("bits", [8, 10, 12, 16])
+def test_bit_depth_range(bits):
+    params = ImagingParams(bit_depth=bits, exposure_s=0.0, background="texture", response="linear",
+                           polarity="dark")
+    frames, _ = render_frames(GEOM, [single_bead((120.0, 100.0))], params, seed=1)
+    assert frames.dtype == (np.uint8 if bits == 8 else np.uint16)
+    assert frames.shape == (1, 200, 240)
+    full = 2 ** bits - 1
+    assert frames.max() <= full
+    assert frames.max() > 0.5 * full  # the range is used
+    assert len(np.unique(frames)) > 20
+
+
+@pytest.mark.parametrize("exact", [False, True])
+@pytest.mark.parametrize("dose", [100.0, 2000.0])
+def test_noise_variance_follows_dose(dose, exact):
+    sigma_e = 3.0
+    params = dataclasses.replace(CLEAN, polarity="dark", photons_per_pixel=dose,
+                                 electronic_noise=sigma_e, exact_poisson=exact)
+    body = single_bead((20.0, 20.0))
+    r = Renderer(GEOM, [body], params, seed=5)
+    img = r.frame(0).astype(np.float64)[60:, 60:]  # away from the bead
+    counts = img / params.digital_per_photon
+    var = counts.var()
+    expected = dose + sigma_e ** 2 + 1.0 / 12.0 / params.digital_per_photon ** 2
+    n = counts.size
+    se = expected * np.sqrt(2.0 / n)
+    assert abs(var - expected) < 5 * se
+    assert abs(counts.mean() - dose) < 5 * np.sqrt(expected / n)
+
+
+def test_noise_is_seeded_and_independent_between_frames():
+    pose = dp.Pose(np.tile([1.0, 0, 0, 0], (3, 1)), np.tile([0.0, 0.0, 750.0], (3, 1)))
+    body = SceneBody("b", np.zeros((1, 3)), 0.5, pose)
+    params = dataclasses.replace(CLEAN, polarity="dark")
+    f1, _ = render_frames(GEOM, [body], params, seed=7)
+    f2, _ = render_frames(GEOM, [body], params, seed=7)
+    f3, _ = render_frames(GEOM, [body], params, seed=8)
+    np.testing.assert_array_equal(f1, f2)
+    assert not np.array_equal(f1, f3)
+    a, b = (f1[i, :60, :60].ravel().astype(float) for i in (0, 1))  # away from the bead
+    assert np.any(a != b) and abs(np.corrcoef(a, b)[0, 1]) < 0.05
+    # Rendering a single frame out of order gives the same image.
+    r = Renderer(GEOM, [body], params, seed=7)
+    np.testing.assert_array_equal(r.frame(2), f1[2])
+
+
+def test_circular_field_and_vignetting():
+    params = dataclasses.replace(CLEAN, polarity="dark", field_radius_px=80.0,
+                                 outside_level=0.0, vignetting=0.3, electronic_noise=0.0,
+                                 photons_per_pixel=1e6)
+    inside = single_bead((120.0, 100.0), name="in")
+    outside = single_bead((5.0, 5.0), name="out")
+    edge = single_bead((120.0 + 78.0, 100.0), name="edge")
+    frames, truth = render_frames(GEOM, [inside, outside, edge], params)
+    img = frames[0].astype(float)
+    vv, uu = np.mgrid[0:200, 0:240]
+    rho = np.hypot(uu - 119.5, vv - 99.5)
+    assert np.all(img[rho > 81] == 0)
+    assert truth["in"].visible[0, 0]
+    assert not truth["out"].visible[0, 0]
+    assert not truth["edge"].visible[0, 0]  # the disc crosses the field edge
+    # Vignetting: the periphery of the field is darker by ~30% at the field radius.
+    ring = img[(rho > 70) & (rho < 75)].mean()
+    centre = img[(rho > 20) & (rho < 25) & (np.abs(uu - 120) > 10)].mean()
+    expected = (1 - 0.3 * (72.5 / 80) ** 2) / (1 - 0.3 * (22.5 / 80) ** 2)
+    np.testing.assert_allclose(ring / centre, expected, rtol=0.01)
+
+
+# --- distortion --------------------------------------------------------------------------------
+
+def test_distortion_round_trip_and_maps():
+    dist = IntensifierDistortion.typical((200, 240), k1=0.05, k2=0.01, s_rad=0.02)
+    rng = np.random.default_rng(0)
+    p = rng.uniform([0, 0], [240, 200], (500, 2))
+    q = dist.distort(p)
+    np.testing.assert_allclose(dist.undistort(q), p, atol=1e-8)
+    # Pincushion pushes points outwards; S-distortion turns them.
+    c = np.array(dist.centre_px)
+    assert np.all(np.linalg.norm(q - c, axis=1) >= np.linalg.norm(p - c, axis=1) - 1e-12)
+    mu, mv = dist.remap_maps((200, 240))
+    assert mu.shape == (200, 240) and mu.dtype == np.float32
+    iq = np.array([[10, 20], [150, 100], [239, 199]])
+    ideal = np.stack([mu[iq[:, 1], iq[:, 0]], mv[iq[:, 1], iq[:, 0]]], 1)
+    np.testing.assert_allclose(dist.distort(ideal.astype(np.float64)), iq, atol=1e-3)
+    with pytest.raises(ValueError, match="radius_px"):
+        IntensifierDistortion((0, 0), -1.0)
+
+
+def test_distorted_bead_lands_on_distorted_truth():
+    dist = IntensifierDistortion.typical((200, 240), k1=0.06, s_rad=0.03)
+    params = dataclasses.replace(CLEAN, distortion=dist)
+    uv = (200.3, 40.8)
+    r = Renderer(GEOM, [single_bead(uv)], params)
+    truth = r.truth["bead"].centres_px[0, 0]
+    np.testing.assert_allclose(truth, dist.distort(np.array(uv)), atol=1e-9)
+    assert np.linalg.norm(truth - uv) > 3.0  # visibly displaced
+    # The distortion's Jacobian varies across the bead (a first-order weighting of its
+    # halves): near the edge of a 6 % pincushion the centroid moves by ~0.02 px.
+    np.testing.assert_allclose(centroid(absorption(r)), truth, atol=0.03)
+    near_centre = Renderer(GEOM, [single_bead((130.2, 95.6))], params)
+    np.testing.assert_allclose(centroid(absorption(near_centre)),
+                               near_centre.truth["bead"].centres_px[0, 0], atol=0.01)
+
+
+# --- motion blur -------------------------------------------------------------------------------
+
+def test_motion_blur_elongates_along_velocity():
+    # A bead moving along +u at 2 px per ms (in the image), exposure 3 ms: a 6 px streak.
+    times = np.array([0.0, 0.01, 0.02])
+    speed_mm_s = 2.0 * 0.2 / (1100 / 750) * 1000  # object mm/s for 2 px/ms on the detector
+    t = np.stack([speed_mm_s * times, np.zeros(3), np.full(3, 750.0)], -1)
+    pose = dp.Pose(np.tile([1.0, 0, 0, 0], (3, 1)), t)
+    body = SceneBody("b", np.array([[0.0, 0.0, 0.0]]), 0.5, pose)
+    still = dataclasses.replace(CLEAN, exposure_s=0.0)
+    moving = dataclasses.replace(CLEAN, exposure_s=0.003)
+    r0 = Renderer(GEOM, [body], still, times_s=times)
+    r1 = Renderer(GEOM, [body], moving, times_s=times)
+    assert r1._offsets.size >= 8
+    for k in range(3):
+        w0, w1 = absorption(r0, k), absorption(r1, k)
+        np.testing.assert_allclose(w1.sum(), w0.sum(), rtol=5e-3)  # same total absorption
+        c1 = centroid(w1)
+        np.testing.assert_allclose(c1, r1.truth["b"].centres_px[k, 0], atol=0.01)
+        vv, uu = np.mgrid[0:200, 0:240]
+        var_u = ((uu - c1[0]) ** 2 * w1).sum() / w1.sum()
+        var_v = ((vv - c1[1]) ** 2 * w1).sum() / w1.sum()
+        var_u0 = ((uu - centroid(w0)[0]) ** 2 * w0).sum() / w0.sum()
+        # streak of length L adds L²/12 to the variance along the motion only
+        np.testing.assert_allclose(var_u - var_u0, 6.0 ** 2 / 12.0, rtol=0.05)
+        np.testing.assert_allclose(var_v, var_u0, rtol=0.02)
+
+
+def test_motion_blur_needs_times():
+    pose = dp.Pose(np.tile([1.0, 0, 0, 0], (2, 1)), np.tile([0.0, 0, 750.0], (2, 1)))
+    body = SceneBody("b", np.zeros((1, 3)), 0.5, pose)
+    with pytest.raises(ValueError, match="times_s"):
+        render_frames(GEOM, [body], ImagingParams())
+    frames, _ = render_frames(GEOM, [body], dataclasses.replace(CLEAN, exposure_s=0.0))
+    assert frames.shape == (2, 200, 240)
+
+
+# --- scenes and truth --------------------------------------------------------------------------
+
+def test_knee_sequence_frames_and_truth():
+    seq = knee_flexion_sequence(cycles=0.1)
+    frames, truth = render_frames(seq.geometry, seq, ImagingParams(), seed=0)
+    assert frames.shape == (seq.num_frames, 1000, 1000) and frames.dtype == np.uint16
+    assert set(truth) == {"femur", "tibia"}
+    for name, px in (("femur", seq.femur_px_true), ("tibia", seq.tibia_px_true)):
+        t = truth[name]
+        assert isinstance(t, BeadTruth)
+        np.testing.assert_allclose(t.centres_px, px, atol=1e-6)
+        assert t.visible.shape == (seq.num_frames, 8) and t.visible.all()
+        np.testing.assert_allclose(t.radius_px, 0.5 * 1100 / 750 / 0.2, rtol=0.05)
+    # Beads are bright on the (bright-bone) background: the bead pixel beats its ring.
+    img = frames[0].astype(float)
+    for u, v in np.rint(truth["femur"].centres_px[0]).astype(int):
+        ring = np.concatenate([img[v - 7, u - 7:u + 8], img[v + 7, u - 7:u + 8]])
+        assert img[v, u] > np.median(ring)
+
+
+def test_occluder_hides_beads():
+    pose = dp.Pose.identity()
+    body = dp.RigidBody(np.array([[0, 0, 750.0], [10, 0, 750], [0, 10, 750], [5, 5, 760]]),
+                        0.5, name="b")
+    ball = SceneBody("ball", np.array([[0.0, 0.0, 500.0]]), 3.0, pose, mu_per_mm=1.0,
+                     occluder=True)
+    params = dataclasses.replace(CLEAN, polarity="dark", electronic_noise=0.0)
+    frames, truth = render_frames(GEOM, [(body, pose), ball], params)
+    np.testing.assert_array_equal(truth["b"].visible[0], [False, True, True, True])
+    assert truth["ball"].visible[0, 0]
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match="polarity"):
+        ImagingParams(polarity="white")
+    with pytest.raises(ValueError, match="bit_depth"):
+        ImagingParams(bit_depth=14)
+    with pytest.raises(ValueError, match="photons_per_pixel"):
+        ImagingParams(photons_per_pixel=0.0)
+    with pytest.raises(ValueError, match="supersample"):
+        ImagingParams(supersample=0)
+    with pytest.raises(TypeError, match="geometry"):
+        render_frames("geometry", [single_bead((1, 1))])
+    with pytest.raises(TypeError, match="scene"):
+        render_frames(GEOM, [])
+    a, b = single_bead((10, 10)), single_bead((50, 50))
+    with pytest.raises(ValueError, match="unique"):
+        render_frames(GEOM, [a, b], CLEAN)
+    with pytest.raises(IndexError):
+        Renderer(GEOM, [a], CLEAN).frame(3)
+
+
+def test_image_intensifier_preset_is_dark_on_texture_in_circle():
+    shape = (480, 480)
+    geom = dp.XrayGeometry.from_sid(1000.0, 0.45, shape)
+    params = ImagingParams.image_intensifier(shape, exposure_s=0.0)
+    body = single_bead((300.0, 200.0), depth=800.0, geometry=geom, radius=0.6)
+    frames, truth = render_frames(geom, [body], params, seed=2)
+    img = frames[0].astype(float)
+    u, v = np.rint(truth["bead"].centres_px[0, 0]).astype(int)
+    assert img[v, u] < np.median(img[v - 8:v + 9, u - 8:u + 9])  # dark bead
+    assert img[0, 0] == 0 and frames.dtype == np.uint16 and frames.max() <= 1023
+    assert 2.0 <= 2 * truth["bead"].radius_px[0, 0] <= 4.0  # a 2-4 px bead
+    # textured background: strong local variation inside the field
+    patch = cv2.GaussianBlur(img[200:280, 200:280], (0, 0), 1.0)
+    assert patch.std() > 3.0
