@@ -36,7 +36,8 @@ def synthetic_cine(n, rows, cols, seed=0):
     """Smooth moving blobs + Poisson-like noise, 12-bit, like a fluoroscopy cine."""
     rng = np.random.default_rng(seed)
     v, u = np.mgrid[0:rows, 0:cols].astype(np.float32)
-    base = 1500 + 800 * np.exp(-(((u - cols / 2) / (0.3 * cols)) ** 2 + ((v - rows / 2) / (0.3 * rows)) ** 2))
+    r2 = ((u - cols / 2) / (0.3 * cols)) ** 2 + ((v - rows / 2) / (0.3 * rows)) ** 2
+    base = 1500 + 800 * np.exp(-r2)
     out = np.empty((n, rows, cols), np.uint16)
     for t in range(n):
         cu, cv = cols * (0.3 + 0.4 * t / max(n - 1, 1)), rows * 0.5
@@ -105,11 +106,14 @@ def main():
         for syntax in args.syntax:
             path = Path(tmp) / f"{syntax}.dcm"
             t0 = time.perf_counter()
-            write_dicom(path, cine, pixel_spacing_mm=(0.2, 0.2), frame_time_s=1 / 30, transfer_syntax=syntax)
+            write_dicom(
+                path, cine, pixel_spacing_mm=(0.2, 0.2), frame_time_s=1 / 30, transfer_syntax=syntax
+            )
             t_write = time.perf_counter() - t0
             m = bench(path, args.frames, cine.nbytes)
             print(
-                f"{syntax:>18} {path.stat().st_size / 2**20:6.0f} {t_write:8.1f} {m['iter fps']:9.1f} "
+                f"{syntax:>18} {path.stat().st_size / 2**20:6.0f} {t_write:8.1f} "
+                f"{m['iter fps']:9.1f} "
                 f"{m['asarray fps']:8.1f} {m['pydicom fps']:8.1f} "
                 f"{m['iter fps'] / m['pydicom fps']:8.2f} {m['iter peak/cine']:8.3f} "
                 f"{m['asarray peak/cine']:8.3f} {m['pydicom peak/cine']:8.3f}"

@@ -14,12 +14,15 @@ from pathlib import Path
 import numpy as np
 import pydicom
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from PIL import Image
 from pydicom.data import get_testdata_file
 from pydicom.encaps import encapsulate
 
+from diffpose.io import _dicom_write
 from diffpose.io._dicom_write import TRANSFER_SYNTAXES, write_dicom
-from diffpose.io._frames import GeometryHints, LazyFrames, RadiographReadError
+from diffpose.io._frames import GeometryHints, LazyFrames, RadiographReadError, blank_frames
 from diffpose.io._radiographs import read_radiographs
 from diffpose.io._stack import natural_key, read_image_stack, write_png_stack
 
@@ -127,7 +130,9 @@ def test_missing_tags_are_none(tmp_path):
 
 def test_pixel_spacing_fallback_and_cine_rate(tmp_path):
     path = write_dicom(
-        tmp_path / "ps.dcm", _noise((3, 5, 6)), extra_tags={"PixelSpacing": [0.5, 0.25], "CineRate": 25}
+        tmp_path / "ps.dcm",
+        _noise((3, 5, 6)),
+        extra_tags={"PixelSpacing": [0.5, 0.25], "CineRate": 25},
     )
     r = read_radiographs(path)
     assert r.pixel_spacing_mm == (0.25, 0.5)  # (du, dv) from [row, column]
@@ -139,7 +144,8 @@ def test_pixel_spacing_fallback_and_cine_rate(tmp_path):
 
 
 def test_bad_frame_time_vector_is_ignored_with_a_note(tmp_path):
-    path = write_dicom(tmp_path / "v.dcm", _noise((3, 4, 4)), extra_tags={"FrameTimeVector": [0, 40]})
+    tags = {"FrameTimeVector": [0, 40]}
+    path = write_dicom(tmp_path / "v.dcm", _noise((3, 4, 4)), extra_tags=tags)
     r = read_radiographs(path)
     assert r.frame_time_s is None
     assert any("FrameTimeVector" in n for n in r.notes)
@@ -156,11 +162,15 @@ def test_jpeg_ls_near_lossless_error_bound(tmp_path):
 
 def test_jpeg2000_lossy_and_jpeg_baseline_are_close(tmp_path):
     frames16 = _smooth((3, 64, 80))
-    out = np.asarray(read_radiographs(write_dicom(tmp_path / "j.dcm", frames16, transfer_syntax="jpeg2000")).frames)
+    path = write_dicom(tmp_path / "j.dcm", frames16, transfer_syntax="jpeg2000")
+    out = np.asarray(read_radiographs(path).frames)
     rel = np.sqrt(np.mean((out.astype(float) - frames16) ** 2)) / frames16.std()
     assert rel < 0.05
     frames8 = _smooth((3, 64, 80), np.uint8, 250)
-    r = read_radiographs(write_dicom(tmp_path / "b.dcm", frames8, transfer_syntax="jpeg-baseline", jpeg_quality=95))
+    path = write_dicom(
+        tmp_path / "b.dcm", frames8, transfer_syntax="jpeg-baseline", jpeg_quality=95
+    )
+    r = read_radiographs(path)
     assert r.geometry_hints.transfer_syntax == "JPEG Baseline (Process 1)"
     out8 = np.asarray(r.frames).astype(float)
     assert out8.dtype == float and np.mean(np.abs(out8 - frames8)) < 2.0
@@ -202,7 +212,9 @@ def test_lazy_indexing_matches_numpy(tmp_path):
 
 def test_lazy_reads_touch_only_the_requested_frame(tmp_path, monkeypatch):
     frames = _noise((5, 6, 7))
-    r = read_radiographs(write_dicom(tmp_path / "c.dcm", frames, transfer_syntax="jpeg-ls-lossless"))
+    r = read_radiographs(
+        write_dicom(tmp_path / "c.dcm", frames, transfer_syntax="jpeg-ls-lossless")
+    )
     # Corrupt frame 3 on disk: frames before it still decode, frame 3 names the file.
     data = bytearray(Path(r.paths[0]).read_bytes())
     ds = pydicom.dcmread(r.paths[0])
@@ -239,6 +251,67 @@ def test_lazy_memory_cine_allocated_at_most_once(tmp_path, syntax):
     assert peak_array < 1.4 * cine  # the result once, plus a few frames of scratch
 
 
+_ARRAY = np.arange(7 * 3 * 4, dtype=np.int32).reshape(7, 3, 4)
+_LAZY = LazyFrames(7, (3, 4), np.int32, lambda i: _ARRAY[i].copy())
+_IDX = st.integers(-7, 6)
+_SLICE = st.builds(slice, st.none() | st.integers(-9, 9), st.none() | st.integers(-9, 9),
+                   st.none() | st.integers(-3, 3).filter(lambda k: k != 0))
+_KEY = st.one_of(
+    _IDX,
+    _SLICE,
+    st.lists(_IDX, max_size=5).map(lambda k: np.array(k, dtype=np.int64)),
+    st.lists(st.booleans(), min_size=7, max_size=7).map(np.array),
+    st.tuples(_IDX | _SLICE, st.integers(-3, 2) | _SLICE),
+    st.tuples(_IDX | _SLICE, _SLICE, st.integers(-4, 3)),
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(_KEY)
+def test_lazy_indexing_property(key):
+    expected = _ARRAY[key]
+    got = _LAZY[key]
+    assert got.shape == expected.shape
+    np.testing.assert_array_equal(got, expected)
+
+
+def test_blank_frames(tmp_path):
+    frames = _noise((5, 8, 9), top=4000)
+    frames[1] = 0
+    frames[3] = 65535
+    frames[4] = 17
+    frames[4, 2, 2] = 18
+    lazy = read_radiographs(write_dicom(tmp_path / "z.dcm", frames, transfer_syntax="rle")).frames
+    np.testing.assert_array_equal(blank_frames(lazy), [False, True, False, True, False])
+    np.testing.assert_array_equal(blank_frames(frames, min_range=2), [0, 1, 0, 1, 1])
+    nan = np.ones((2, 3, 3))
+    nan[0, 0, 0] = np.nan
+    np.testing.assert_array_equal(blank_frames(nan + np.arange(9).reshape(3, 3)), [True, False])
+    with pytest.raises(ValueError, match=r"\(T, H, W\)"):
+        blank_frames(np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="min_range"):
+        blank_frames(frames, min_range=0)
+
+
+def test_extended_offset_table_past_the_basic_table_limit(tmp_path, monkeypatch):
+    monkeypatch.setattr(_dicom_write, "_MAX_BOT_BYTES", 100)  # as if the frames were > 4 GiB
+    frames = _noise((3, 10, 12))
+    path = write_dicom(tmp_path / "eot.dcm", frames, transfer_syntax="rle")
+    ds = pydicom.dcmread(path)
+    assert "ExtendedOffsetTable" in ds
+    np.testing.assert_array_equal(ds.pixel_array, frames)
+    np.testing.assert_array_equal(read_radiographs(path).frames[::-1], frames[::-1])
+
+
+def test_write_dicom_accepts_jax_arrays(tmp_path):
+    import jax.numpy as jnp
+
+    frames = _noise((2, 5, 6))
+    for syntax in ("explicit", "rle"):
+        path = write_dicom(tmp_path / f"j_{syntax}.dcm", jnp.asarray(frames), transfer_syntax=syntax)
+        np.testing.assert_array_equal(np.asarray(read_radiographs(path).frames), frames)
+
+
 # ---------------------------------------------------------------- pixel conventions
 
 
@@ -265,13 +338,15 @@ def test_monochrome1_is_inverted_by_default(tmp_path):
 
 def test_rescale_slope_intercept(tmp_path):
     frames = _noise((2, 4, 5))
-    path = write_dicom(tmp_path / "r.dcm", frames, extra_tags={"RescaleSlope": "0.5", "RescaleIntercept": "-100"})
+    tags = {"RescaleSlope": "0.5", "RescaleIntercept": "-100"}
+    path = write_dicom(tmp_path / "r.dcm", frames, extra_tags=tags)
     r = read_radiographs(path)
     assert r.rescaled and r.frames.dtype == np.float32
     np.testing.assert_allclose(np.asarray(r.frames), frames * 0.5 - 100.0, rtol=1e-6)
     raw = read_radiographs(path, rescale=False)
     assert raw.frames.dtype == np.uint16 and not raw.rescaled
-    identity = write_dicom(tmp_path / "i.dcm", frames, extra_tags={"RescaleSlope": 1, "RescaleIntercept": 0})
+    tags = {"RescaleSlope": 1, "RescaleIntercept": 0}
+    identity = write_dicom(tmp_path / "i.dcm", frames, extra_tags=tags)
     assert read_radiographs(identity).frames.dtype == np.uint16
 
 
@@ -343,7 +418,8 @@ def test_pydicom_test_files_match_pydicom(name):
     expected = ds.pixel_array
     n = int(ds.get("NumberOfFrames", 1) or 1)
     if ds.SamplesPerPixel == 3:
-        expected = np.clip(np.rint(expected.astype(np.float32) @ np.float32([0.299, 0.587, 0.114])), 0, 255)
+        luma = np.float32([0.299, 0.587, 0.114])
+        expected = np.clip(np.rint(expected.astype(np.float32) @ luma), 0, 255)
     if n == 1:
         expected = expected[None]
     r = read_radiographs(path)
@@ -409,7 +485,8 @@ def test_dicom_without_pixel_data(tmp_path):
 
 
 def test_unsupported_photometric_and_transfer_syntax(tmp_path):
-    path = _rewrite(write_dicom(tmp_path / "p.dcm", _noise((1, 4, 4))), PhotometricInterpretation="PALETTE COLOR")
+    path = write_dicom(tmp_path / "p.dcm", _noise((1, 4, 4)))
+    _rewrite(path, PhotometricInterpretation="PALETTE COLOR")
     with pytest.raises(RadiographReadError, match="p.dcm: PhotometricInterpretation PALETTE COLOR"):
         read_radiographs(path)
     path = write_dicom(tmp_path / "u.dcm", _noise((1, 4, 4)), transfer_syntax="rle")
@@ -476,7 +553,9 @@ def test_bare_dataset_without_preamble_or_file_meta(tmp_path):
 
 def test_nominal_geometry_from_tags(tmp_path):
     r = read_radiographs(
-        write_dicom(tmp_path / "g.dcm", _noise((1, 30, 40)), pixel_spacing_mm=(0.2, 0.25), sid_mm=1000)
+        write_dicom(
+            tmp_path / "g.dcm", _noise((1, 30, 40)), pixel_spacing_mm=(0.2, 0.25), sid_mm=1000
+        )
     )
     geom = r.nominal_geometry()
     assert geom.shape == (30, 40)
@@ -506,6 +585,17 @@ def test_dicom_series_sorted_by_instance_number(tmp_path):
     assert [os.path.basename(p) for p in r.paths] == ["b.dcm", "d.dcm", "a.dcm", "c.dcm"]
     assert r.geometry_hints.sid_mm == 1000 and r.pixel_spacing_mm == (0.15, 0.15)
     assert r.frame_time_s is None
+
+
+def test_dicom_series_without_instance_numbers_sorted_by_time_then_name(tmp_path):
+    frames = _noise((3, 4, 5))
+    write_dicom(tmp_path / "z.dcm", frames[0:1], extra_tags={"AcquisitionTime": "101500.10"})
+    write_dicom(tmp_path / "a.dcm", frames[1:2], extra_tags={"AcquisitionTime": "101500.20"})
+    write_dicom(tmp_path / "m.dcm", frames[2:3], extra_tags={"AcquisitionTime": "101500.30"})
+    for p in tmp_path.glob("*.dcm"):
+        _rewrite(p, InstanceNumber=None)
+    r = read_radiographs(tmp_path)
+    np.testing.assert_array_equal(np.asarray(r.frames), frames)
 
 
 def test_dicom_series_with_mismatched_shape(tmp_path):

@@ -154,7 +154,8 @@ def _layout(path: str) -> _Layout:
             # parse an image header from it (it detects the VR and byte order itself).
             ds = _bare_dataset(f)
             if ds is None:
-                raise _error(path, "not a DICOM file (no 'DICM' marker and no DICOM header)") from None
+                problem = "not a DICOM file (no 'DICM' marker and no DICOM header)"
+                raise _error(path, problem) from None
             inferred = True
         except Exception as exc:  # pydicom raises many types on corrupt headers
             raise _error(path, f"corrupt or truncated DICOM header ({exc})") from None
@@ -211,7 +212,8 @@ def _layout(path: str) -> _Layout:
         if not decoder.is_available:
             raise _error(
                 path,
-                f"cannot decode transfer syntax {tsyntax.name}: install a decoder ({_install_hint(decoder)})",
+                f"cannot decode transfer syntax {tsyntax.name}: install a decoder "
+                f"({_install_hint(decoder)})",
             )
 
         rows = _int_attr(path, ds, "Rows")
@@ -469,7 +471,9 @@ def _frame_reader(layout: _Layout, plan: _Pixels) -> Callable[[int], np.ndarray]
                 layout.path, f"frame {i} could not be decoded ({type(exc).__name__}: {exc})"
             ) from None
         if arr.shape != expected:
-            raise _error(layout.path, f"frame {i} decoded to shape {arr.shape}, expected {expected}")
+            raise _error(
+                layout.path, f"frame {i} decoded to shape {arr.shape}, expected {expected}"
+            )
         return _postprocess(arr, plan, base)
 
     return read
@@ -510,7 +514,9 @@ def _assemble(
         spacing, source = hints.imager_pixel_spacing_mm, "ImagerPixelSpacing"
     elif hints.pixel_spacing_mm is not None:
         spacing, source = hints.pixel_spacing_mm, "PixelSpacing"
-        notes.append("no ImagerPixelSpacing; pixel_spacing_mm is PixelSpacing (may be at the patient)")
+        notes.append(
+            "no ImagerPixelSpacing; pixel_spacing_mm is PixelSpacing (may be at the patient)"
+        )
     else:
         spacing, source = None, None
     if series:
@@ -557,6 +563,12 @@ def read_dicom_series(
                 f"frames of {lay.rows} x {lay.cols} {plan.dtype} do not match the series' first "
                 f"file {os.path.basename(first.path)} ({first.rows} x {first.cols} {plan0.dtype})",
             )
-    if len({lay.ds.get("ImagerPixelSpacing", None) and tuple(lay.ds.ImagerPixelSpacing) for lay in layouts}) > 1:
+    spacings = {
+        tuple(float(x) for x in lay.ds.ImagerPixelSpacing)
+        if "ImagerPixelSpacing" in lay.ds
+        else None
+        for lay in layouts
+    }
+    if len(spacings) > 1:
         notes.append("ImagerPixelSpacing differs between files; the first file's value is used")
     return _assemble(layouts, plans, notes, series=True)

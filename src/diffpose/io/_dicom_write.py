@@ -154,7 +154,9 @@ def _encode_frames(
     if not encoder.is_available:
         missing = "; ".join(encoder.missing_dependencies) or "no encoding plug-in available"
         raise RuntimeError(f"cannot encode {tsyntax.name}: {missing}")
-    plugin = "pylibjpeg" if tsyntax == RLELossless and "pylibjpeg" in encoder.available_plugins else ""
+    # pylibjpeg-rle is much faster than pydicom's pure-Python RLE encoder.
+    fast = tsyntax == RLELossless and "pylibjpeg" in encoder.available_plugins
+    plugin = "pylibjpeg" if fast else ""
     for frame in _iter_frames(frames, n):
         yield encoder.encode(frame, encoding_plugin=plugin, **opts)
 
@@ -309,7 +311,9 @@ def write_dicom(
         if isinstance(frames, np.ndarray):
             ds.PixelData = np.ascontiguousarray(frames, dtype=little).tobytes()
         else:
-            ds.PixelData = b"".join(f.astype(little, copy=False).tobytes() for f in _iter_frames(frames, n))
+            ds.PixelData = b"".join(
+                f.astype(little, copy=False).tobytes() for f in _iter_frames(frames, n)
+            )
         ds["PixelData"].VR = "OB" if bits_allocated == 8 else "OW"
         ds.LossyImageCompression = "00"
     else:

@@ -221,6 +221,33 @@ class LazyFrames:
         return out if dtype is None else out.astype(dtype, copy=False)
 
 
+def blank_frames(frames: Any, *, min_range: float = 1.0) -> np.ndarray:
+    """`(T,)` bool: True for frames with no image content (all black, saturated or constant).
+
+    A frame is blank when `max - min < min_range` over its pixels (NaN pixels count as
+    blank frames too). Such frames carry no bead information; tracking should skip them
+    rather than report fitted poses. Works frame by frame on a `LazyFrames` (one decoded
+    frame in memory at a time) or on any `(T, H, W)` array.
+
+    Raises:
+        ValueError: `frames` is not `(T, H, W)` or `min_range` is not positive.
+    """
+    shape = getattr(frames, "shape", None)
+    if shape is None:
+        frames = np.asarray(frames)
+        shape = frames.shape
+    if len(shape) != 3:
+        raise ValueError(f"frames must have shape (T, H, W), got {tuple(shape)}")
+    if not (np.isfinite(min_range) and min_range > 0):
+        raise ValueError(f"min_range must be finite and > 0, got {min_range!r}")
+    out = np.zeros(int(shape[0]), dtype=bool)
+    for t in range(int(shape[0])):
+        frame = np.asarray(frames[t])
+        lo, hi = np.min(frame), np.max(frame)
+        out[t] = bool(not np.isfinite(hi - lo) or float(hi) - float(lo) < min_range)
+    return out
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Radiographs:
     """A sequence of radiographs with the metadata the file holds.

@@ -34,7 +34,9 @@ def _kind(path: str) -> str:
     return "unknown"
 
 
-def _read_files(paths: list[str], origin: str, *, invert: bool | None, rescale: bool) -> Radiographs:
+def _read_files(
+    paths: list[str], origin: str, *, invert: bool | None, rescale: bool
+) -> Radiographs:
     kinds = {p: _kind(p) for p in paths}
     dicom = [p for p in paths if kinds[p] == "dicom"]
     images = [p for p in paths if kinds[p] == "image"]
