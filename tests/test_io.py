@@ -308,7 +308,9 @@ def test_write_dicom_accepts_jax_arrays(tmp_path):
 
     frames = _noise((2, 5, 6))
     for syntax in ("explicit", "rle"):
-        path = write_dicom(tmp_path / f"j_{syntax}.dcm", jnp.asarray(frames), transfer_syntax=syntax)
+        path = write_dicom(
+            tmp_path / f"j_{syntax}.dcm", jnp.asarray(frames), transfer_syntax=syntax
+        )
         np.testing.assert_array_equal(np.asarray(read_radiographs(path).frames), frames)
 
 
@@ -497,6 +499,30 @@ def test_unsupported_photometric_and_transfer_syntax(tmp_path):
         read_radiographs(path)
 
 
+def test_missing_decoder_names_the_package(tmp_path, monkeypatch):
+    from diffpose.io import _dicom
+
+    class Unavailable:
+        is_available = False
+        missing_dependencies = ["pyjpegls - requires numpy and pyjpegls"]
+
+    path = write_dicom(
+        tmp_path / "ls.dcm", _smooth((1, 16, 16)), transfer_syntax="jpeg-ls-lossless"
+    )
+    monkeypatch.setattr(_dicom, "get_decoder", lambda uid: Unavailable())
+    with pytest.raises(RadiographReadError, match="ls.dcm: cannot decode .*install.*pyjpegls"):
+        read_radiographs(path)
+
+
+def test_repr_summarises(tmp_path):
+    path = write_dicom(tmp_path / "r.dcm", _noise((3, 4, 5)), pixel_spacing_mm=(0.2, 0.2),
+                       frame_time_s=0.5, sid_mm=1000)
+    text = repr(read_radiographs(path))
+    assert "3 x 4 x 5 uint16" in text and "ImagerPixelSpacing" in text and "1 s" in text
+    bare = read_radiographs(write_dicom(tmp_path / "b.dcm", _noise((1, 2, 2))))
+    assert "no spacing" in repr(bare) and "no times" in repr(bare)
+
+
 def test_write_dicom_rejects_bad_input(tmp_path):
     p = tmp_path / "x.dcm"
     with pytest.raises(TypeError, match="uint8 or uint16"):
@@ -528,6 +554,14 @@ def test_write_dicom_rejects_bad_input(tmp_path):
     with pytest.raises(ValueError, match="not a DICOM keyword"):
         write_dicom(p, np.zeros((1, 4, 4), np.uint16), extra_tags={"NoSuchTag": 1})
     assert not p.exists()
+
+
+def test_write_dicom_encoder_failure_is_explained(tmp_path):
+    with pytest.raises(RuntimeError, match="encoding of frame 0 failed.*'rle'"):
+        write_dicom(
+            tmp_path / "x.dcm", _noise((2, 4, 4), top=65535), transfer_syntax="jpeg-ls-lossless"
+        )
+    assert not (tmp_path / "x.dcm").exists()
 
 
 def test_write_dicom_from_lazy_frames(tmp_path):

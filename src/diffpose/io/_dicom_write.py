@@ -157,8 +157,16 @@ def _encode_frames(
     # pylibjpeg-rle is much faster than pydicom's pure-Python RLE encoder.
     fast = tsyntax == RLELossless and "pylibjpeg" in encoder.available_plugins
     plugin = "pylibjpeg" if fast else ""
-    for frame in _iter_frames(frames, n):
-        yield encoder.encode(frame, encoding_plugin=plugin, **opts)
+    for i, frame in enumerate(_iter_frames(frames, n)):
+        try:
+            yield encoder.encode(frame, encoding_plugin=plugin, **opts)
+        except Exception as exc:  # encoder plug-ins raise RuntimeError/ValueError variously
+            detail = " ".join(str(exc).split())
+            raise RuntimeError(
+                f"{tsyntax.name} encoding of frame {i} failed ({detail}); very small or "
+                "incompressible frames can overflow an encoder's output buffer: use "
+                "transfer_syntax='rle' or 'explicit' for those"
+            ) from None
 
 
 def write_dicom(
@@ -216,7 +224,8 @@ def write_dicom(
         TypeError/ValueError: frames that are not a non-empty `(T, H, W)` uint8/uint16 stack,
             values above `bits_stored`, bad geometry or timing values, an unknown
             `transfer_syntax` or a 16-bit stack for "jpeg-baseline".
-        RuntimeError: the encoder for the requested syntax is not installed.
+        RuntimeError: the encoder for the requested syntax is not installed, or it failed on
+            a frame (the message names the frame).
 
     Memory: "explicit"/"implicit" build the whole Pixel Data value in memory (one copy of the
     frames as bytes); compressed syntaxes hold the encoded frames only.

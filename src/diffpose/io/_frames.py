@@ -288,6 +288,24 @@ class Radiographs:
     def __len__(self) -> int:
         return len(self.frames)
 
+    def __repr__(self) -> str:
+        t, h, w = (int(x) for x in self.frames.shape)
+        if self.frame_time_s is None:
+            timing = "no times"
+        else:
+            span = float(self.frame_time_s[-1])
+            timing = f"{t} times over {span:.4g} s ({self.frame_time_source})"
+        spacing = (
+            f"{self.pixel_spacing_mm} mm ({self.pixel_spacing_source})"
+            if self.pixel_spacing_mm is not None
+            else "no spacing"
+        )
+        source = self.paths[0] if len(self.paths) == 1 else f"{len(self.paths)} files"
+        return (
+            f"Radiographs({t} x {h} x {w} {self.frames.dtype}, {spacing}, {timing}, "
+            f"sid_mm={self.geometry_hints.sid_mm}, from {source})"
+        )
+
     @property
     def shape(self) -> tuple[int, int]:
         """`(rows, cols)` of one frame, the order of `XrayGeometry.shape`."""
