@@ -667,6 +667,15 @@ def test_multipage_tiff_and_colour_png(tmp_path):
     assert r.frames.shape == (5, 8, 9) and r.frames.dtype == np.uint16
     np.testing.assert_array_equal(np.asarray(r.frames), frames)
     np.testing.assert_array_equal(r.frames[-2], frames[-2])
+    np.testing.assert_array_equal(np.stack(list(r.frames)), frames)  # sequential reader
+    np.testing.assert_array_equal(np.asarray(r.frames, dtype=np.float32), frames)
+    inv = read_radiographs(path, invert=True)
+    np.testing.assert_array_equal(np.stack(list(inv.frames)), 65535 - frames)
+    np.testing.assert_array_equal(inv.frames[1:3], 65535 - frames[1:3])
+    odd = [Image.fromarray(f) for f in frames[:2]] + [Image.fromarray(frames[2, :, :8])]
+    odd[0].save(tmp_path / "odd.tif", save_all=True, append_images=odd[1:])
+    with pytest.raises(RadiographReadError, match="odd.tif: page 2 is 8 x 8"):
+        read_radiographs(tmp_path / "odd.tif")
     rgb = np.random.default_rng(1).integers(0, 256, (8, 9, 3)).astype(np.uint8)
     Image.fromarray(rgb, "RGB").save(tmp_path / "c.png")
     c = read_radiographs(tmp_path / "c.png")

@@ -101,8 +101,9 @@ class LazyFrames:
     **Memory.** At most one decoded frame is held per `frames[i]` / iteration step, and
     nothing is cached: reading frame `i` twice decodes it twice. `frames[a:b]` allocates
     only the `(b - a, H, W)` result; `np.asarray(frames)` allocates the whole cine exactly
-    once (`T*H*W*itemsize` bytes, see `.nbytes`) and fills it frame by frame, so a long cine
-    never needs to fit in memory twice. Every returned array is a fresh, writable array.
+    once (`T*H*W*itemsize` bytes, see `.nbytes`; with `dtype=` it is allocated once in that
+    dtype) and fills it frame by frame, so a long cine never needs to fit in memory twice.
+    Every returned array is a fresh, writable array.
     """
 
     def __init__(
@@ -112,12 +113,16 @@ class LazyFrames:
         dtype: np.dtype[Any],
         read_frame: Callable[[int], np.ndarray],
         description: str = "",
+        iterate: Callable[[], Iterator[np.ndarray]] | None = None,
     ):
         self._n = int(n_frames)
         self._frame_shape = (int(frame_shape[0]), int(frame_shape[1]))
         self._dtype = np.dtype(dtype)
         self._read_frame = read_frame
         self._description = description
+        # Optional faster sequential reader (e.g. multi-page TIFF, where seeking to page k
+        # walks k directory entries); it must yield exactly what read_frame(0..n-1) would.
+        self._iterate = iterate
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -150,7 +155,9 @@ class LazyFrames:
     def frame(self, i: int) -> np.ndarray:
         """Decode frame `i` (negative indices count from the end) as an `(H, W)` array."""
         k = _normalise_index(i, self._n)
-        out = self._read_frame(k)
+        return self._checked(k, self._read_frame(k))
+
+    def _checked(self, k: int, out: np.ndarray) -> np.ndarray:
         if out.shape != self._frame_shape or out.dtype != self._dtype:
             # Sources check this themselves with the file's name; this guards the contract.
             raise RuntimeError(
@@ -159,8 +166,12 @@ class LazyFrames:
             )
         return out
 
-    def _gather(self, indices: list[int]) -> np.ndarray:
-        out = np.empty((len(indices), *self._frame_shape), dtype=self._dtype)
+    def _gather(self, indices: list[int], dtype: Any = None) -> np.ndarray:
+        out = np.empty((len(indices), *self._frame_shape), dtype=dtype or self._dtype)
+        if indices == list(range(self._n)):
+            for j, frame in enumerate(self):
+                out[j] = frame  # cast frame by frame: the cine is allocated once, as `dtype`
+            return out
         for j, k in enumerate(indices):
             out[j] = self.frame(k)
         return out
@@ -211,14 +222,21 @@ class LazyFrames:
         return np.stack(parts)
 
     def __iter__(self) -> Iterator[np.ndarray]:
-        for k in range(self._n):
-            yield self.frame(k)
+        if self._iterate is None:
+            for k in range(self._n):
+                yield self.frame(k)
+            return
+        count = 0
+        for k, out in enumerate(self._iterate()):
+            yield self._checked(k, out)
+            count += 1
+        if count != self._n:
+            raise RuntimeError(f"sequential reader yielded {count} frames, expected {self._n}")
 
     def __array__(self, dtype: Any = None, copy: bool | None = None) -> np.ndarray:
         if copy is False:
             raise ValueError("LazyFrames cannot be viewed without decoding (copy=False)")
-        out = self._gather(list(range(self._n)))
-        return out if dtype is None else out.astype(dtype, copy=False)
+        return self._gather(list(range(self._n)), dtype)
 
 
 def blank_frames(frames: Any, *, min_range: float = 1.0) -> np.ndarray:

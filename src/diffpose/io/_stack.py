@@ -88,6 +88,38 @@ def _page_reader(pages: list[tuple[str, int]], shape: tuple[int, int], dtype: np
     return read
 
 
+def _page_iterator(pages: list[tuple[str, int]], shape: tuple[int, int], dtype: np.dtype[Any]):
+    """Read pages in order, opening each file once (pillow seeks a TIFF page by walking the
+    directory chain, so per-page random access would cost O(T^2) for a long stack)."""
+
+    def iterate():
+        i = 0
+        while i < len(pages):
+            path = pages[i][0]
+            try:
+                with _open(path) as im:
+                    while i < len(pages) and pages[i][0] == path:
+                        page = pages[i][1]
+                        im.seek(page)
+                        arr = _to_grey(im, path, page)
+                        if arr.shape != shape or arr.dtype != dtype:
+                            raise RadiographReadError(
+                                path,
+                                f"page {page} is {arr.shape} {arr.dtype}, the stack is "
+                                f"{shape} {dtype}",
+                            )
+                        yield arr
+                        i += 1
+            except RadiographReadError:
+                raise
+            except (OSError, ValueError, EOFError, SyntaxError) as exc:
+                page = pages[i][1]
+                where = f"page {page}" if page else "image"
+                raise RadiographReadError(path, f"{where} could not be decoded ({exc})") from None
+
+    return iterate
+
+
 def read_image_stack(paths: list[str], *, invert: bool | None = None) -> Radiographs:
     """Read PNG/TIFF files (each possibly multi-page) as one lazily decoded `(T, H, W)` stack.
 
@@ -106,23 +138,32 @@ def read_image_stack(paths: list[str], *, invert: bool | None = None) -> Radiogr
     mode0 = None
     for path in paths:
         with _open(path) as im:
-            mode = im.mode
-            if mode not in _MODE_DTYPE:
-                raise RadiographReadError(path, f"pillow image mode {mode!r} is not supported")
-            size = (int(im.size[1]), int(im.size[0]))  # pillow size is (width, height)
             n_pages = int(getattr(im, "n_frames", 1))
-        if shape is None:
-            shape, mode0 = size, mode
-        elif size != shape or np.dtype(_MODE_DTYPE[mode]) != np.dtype(_MODE_DTYPE[mode0]):
-            raise RadiographReadError(
-                path,
-                f"image is {size[0]} x {size[1]} ({mode}) but the stack's first image "
-                f"{os.path.basename(paths[0])} is {shape[0]} x {shape[1]} ({mode0})",
-            )
+            for k in range(n_pages):
+                # Headers only (pillow decodes pixels on access): every page is checked now,
+                # so a mismatch is reported when the stack is opened, naming file and page.
+                try:
+                    im.seek(k)
+                except (OSError, ValueError, EOFError) as exc:
+                    raise RadiographReadError(path, f"page {k} cannot be read ({exc})") from None
+                mode = im.mode
+                if mode not in _MODE_DTYPE:
+                    raise RadiographReadError(path, f"pillow image mode {mode!r} is not supported")
+                size = (int(im.size[1]), int(im.size[0]))  # pillow size is (width, height)
+                if shape is None:
+                    shape, mode0 = size, mode
+                elif size != shape or np.dtype(_MODE_DTYPE[mode]) != np.dtype(_MODE_DTYPE[mode0]):
+                    where = f"page {k} is" if n_pages > 1 else "image is"
+                    raise RadiographReadError(
+                        path,
+                        f"{where} {size[0]} x {size[1]} ({mode}) but the stack's first image "
+                        f"{os.path.basename(paths[0])} is {shape[0]} x {shape[1]} ({mode0})",
+                    )
         pages.extend((path, k) for k in range(n_pages))
     assert shape is not None and mode0 is not None
     dtype = np.dtype(_MODE_DTYPE[mode0])
     read = _page_reader(pages, shape, dtype)
+    iterate = _page_iterator(pages, shape, dtype)
     notes: list[str] = []
     if mode0 in ("RGB", "RGBA", "P"):
         notes.append(f"{mode0} colour images converted to grey (ITU-R BT.601 luma)")
@@ -136,8 +177,16 @@ def read_image_stack(paths: list[str], *, invert: bool | None = None) -> Radiogr
         def read(i: int) -> np.ndarray:
             return (top - plain(i)).astype(dtype)
 
+        plain_iterate = iterate
+
+        def iterate():
+            for frame in plain_iterate():
+                yield (top - frame).astype(dtype)
+
         notes.append(f"values inverted on request ({top} - value)")
-    frames = LazyFrames(len(pages), shape, dtype, read, description=f"{len(paths)} image file(s)")
+    frames = LazyFrames(
+        len(pages), shape, dtype, read, description=f"{len(paths)} image file(s)", iterate=iterate
+    )
     return Radiographs(
         frames=frames,
         pixel_spacing_mm=None,
