@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import os
+import struct
 import tracemalloc
 from pathlib import Path
 
@@ -440,6 +441,64 @@ def test_jpeg_lossless_process14_if_shipped():
     ds = pydicom.dcmread(path)
     r = read_radiographs(path)
     assert r.frames.shape[-2:] == (ds.Rows, ds.Columns)
+
+
+def _jpeg_lossless_sv1(image, precision):
+    """Encode a 2-D unsigned image as JPEG lossless, process 14, first-order prediction
+    (selection value 1), one Huffman table in which every category 0..16 has a 5-bit code
+    (ITU-T T.81 Annex H)."""
+    img = np.asarray(image, dtype=np.int64)
+    rows, cols = img.shape
+    pred = np.empty_like(img)
+    pred[0, 0] = 1 << (precision - 1)
+    pred[0, 1:] = img[0, :-1]
+    pred[1:, 0] = img[:-1, 0]
+    pred[1:, 1:] = img[1:, :-1]
+    diff = (img - pred) % 65536
+    diff = np.where(diff > 32768, diff - 65536, diff)
+    bits = []
+    for d in diff.ravel().tolist():
+        ssss = 0 if d == 0 else int(abs(d)).bit_length()
+        bits.append(format(ssss, "05b"))
+        if 0 < ssss < 16:
+            extra = d if d > 0 else d - 1
+            bits.append(format(extra & ((1 << ssss) - 1), f"0{ssss}b"))
+    stream = "".join(bits)
+    stream += "1" * (-len(stream) % 8)
+    data = bytearray()
+    for k in range(0, len(stream), 8):
+        byte = int(stream[k : k + 8], 2)
+        data.append(byte)
+        if byte == 0xFF:
+            data.append(0x00)
+    sof = struct.pack(">HBHHBBBB", 11, precision, rows, cols, 1, 1, 0x11, 0)
+    dht = struct.pack(">HB", 2 + 1 + 16 + 17, 0x00) + bytes([0, 0, 0, 0, 17] + [0] * 11)
+    dht += bytes(range(17))
+    sos = struct.pack(">HBBBBBB", 8, 1, 1, 0x00, 1, 0, 0)
+    head = b"\xff\xd8" + b"\xff\xc3" + sof + b"\xff\xc4" + dht + b"\xff\xda" + sos
+    return head + bytes(data) + b"\xff\xd9"
+
+
+@pytest.mark.parametrize("fragments,bot", [(1, False), (2, True), (2, False)])
+def test_jpeg_lossless_process14_multiframe(tmp_path, fragments, bot):
+    # No JPEG lossless encoder is installed, so the test writes the codestreams itself
+    # (T.81 Annex H, above) and checks that pylibjpeg decodes them through the reader: one
+    # fragment per frame, frames split over two fragments with and without a Basic Offset Table.
+    frames = _noise((3, 24, 30), top=4095)
+    frames[1, 4, :] = 4095
+    path = write_dicom(tmp_path / "ll.dcm", np.zeros_like(frames), bits_stored=12)
+    ds = pydicom.dcmread(path)
+    ds.file_meta.TransferSyntaxUID = pydicom.uid.JPEGLosslessSV1
+    codestreams = [_jpeg_lossless_sv1(f, 12) for f in frames]
+    ds.PixelData = encapsulate(codestreams, fragments_per_frame=fragments, has_bot=bot)
+    ds["PixelData"].VR = "OB"
+    ds["PixelData"].is_undefined_length = True
+    ds.save_as(path)
+    r = read_radiographs(path)
+    assert r.geometry_hints.transfer_syntax == pydicom.uid.JPEGLosslessSV1.name
+    np.testing.assert_array_equal(r.frames[2], frames[2])
+    np.testing.assert_array_equal(np.asarray(r.frames), frames)
+    np.testing.assert_array_equal(pydicom.dcmread(path).pixel_array, frames)
 
 
 def test_truncated_pydicom_file():
