@@ -144,6 +144,33 @@ def test_pixel_spacing_fallback_and_cine_rate(tmp_path):
     np.testing.assert_allclose(r.frame_time_s, [0.0, 0.04, 0.08])
 
 
+def test_enhanced_functional_group_tags(tmp_path):
+    from pydicom.dataset import Dataset
+
+    path = write_dicom(tmp_path / "e.dcm", _noise((2, 5, 6)))
+    ds = pydicom.dcmread(path)
+    geometry, pixel_props, measures, positioner = Dataset(), Dataset(), Dataset(), Dataset()
+    geometry.DistanceSourceToDetector = "1200"
+    pixel_props.ImagerPixelSpacing = [0.3, 0.2]
+    measures.PixelSpacing = [0.25, 0.15]
+    positioner.PositionerPrimaryAngle = "-30"
+    shared = Dataset()
+    shared.XRayGeometrySequence = [geometry]
+    shared.FramePixelDataPropertiesSequence = [pixel_props]
+    shared.PixelMeasuresSequence = [measures]
+    per_frame = Dataset()
+    per_frame.PositionerPositionSequence = [positioner]
+    ds.SharedFunctionalGroupsSequence = [shared]
+    ds.PerFrameFunctionalGroupsSequence = [per_frame, per_frame]
+    ds.save_as(path)
+    r = read_radiographs(path)
+    h = r.geometry_hints
+    assert h.sid_mm == 1200 and h.primary_angle_deg == -30 and h.secondary_angle_deg is None
+    assert r.pixel_spacing_mm == (0.2, 0.3) and r.pixel_spacing_source == "ImagerPixelSpacing"
+    assert h.pixel_spacing_mm == (0.15, 0.25)
+    assert any("first frame's functional group PositionerPositionSequence" in n for n in r.notes)
+
+
 def test_bad_frame_time_vector_is_ignored_with_a_note(tmp_path):
     tags = {"FrameTimeVector": [0, 40]}
     path = write_dicom(tmp_path / "v.dcm", _noise((3, 4, 4)), extra_tags=tags)

@@ -280,8 +280,29 @@ def _layout(path: str) -> _Layout:
     return _Layout(path, ds, n_frames, rows, cols, value_offset, opts, in_memory)
 
 
-def _float(ds: Dataset, keyword: str, notes: list[str]) -> float | None:
+def _value(ds: Dataset, keyword: str, notes: list[str]) -> Any:
+    """A tag's value from the top level, else from the Enhanced multi-frame functional groups
+    (shared, then the first frame's), else None."""
     value = ds.get(keyword, None)
+    if value is not None and value != "":
+        return value
+    for group in ("SharedFunctionalGroupsSequence", "PerFrameFunctionalGroupsSequence"):
+        items = ds.get(group, None)
+        if not items:
+            continue
+        for elem in items[0]:
+            if elem.VR != "SQ" or not elem.value:
+                continue
+            inner = elem.value[0].get(keyword, None)
+            if inner is not None and inner != "":
+                where = "shared" if group.startswith("Shared") else "first frame's"
+                notes.append(f"{keyword} taken from the {where} functional group {elem.keyword}")
+                return inner
+    return None
+
+
+def _float(ds: Dataset, keyword: str, notes: list[str]) -> float | None:
+    value = _value(ds, keyword, notes)
     if value is None or value == "":
         return None
     try:
@@ -297,7 +318,7 @@ def _float(ds: Dataset, keyword: str, notes: list[str]) -> float | None:
 
 def _spacing_uv(ds: Dataset, keyword: str, notes: list[str]) -> tuple[float, float] | None:
     """DICOM spacing `[row spacing, column spacing]` → our `(du, dv)` = (column, row)."""
-    value = ds.get(keyword, None)
+    value = _value(ds, keyword, notes)
     if value is None or value == "":
         return None
     try:
