@@ -440,6 +440,8 @@ def test_rgb_and_ybr_jpeg_frames_become_grey(tmp_path):
         "ExplVR_BigEnd.dcm",
         "image_dfl.dcm",
         "rtdose.dcm",
+        "SC_ybr_full_422_uncompressed.dcm",
+        "liver_1frame.dcm",
     ],
 )
 def test_pydicom_test_files_match_pydicom(name):
@@ -635,6 +637,12 @@ def test_write_dicom_rejects_bad_input(tmp_path):
         write_dicom(p, np.zeros((1, 4, 4), np.uint16), sid_mm=0)
     with pytest.raises(ValueError, match="must not exceed"):
         write_dicom(p, np.zeros((1, 4, 4), np.uint16), sid_mm=900, sod_mm=1000)
+    with pytest.raises(ValueError, match=r"primary_angle_deg must be in \[-180, 180\]"):
+        write_dicom(p, np.zeros((1, 4, 4), np.uint16), primary_angle_deg=200)
+    with pytest.raises(ValueError, match="secondary_angle_deg must be in"):
+        write_dicom(p, np.zeros((1, 4, 4), np.uint16), secondary_angle_deg=-91)
+    with pytest.raises(ValueError, match="must be finite"):
+        write_dicom(p, np.zeros((1, 4, 4), np.uint16), primary_angle_deg=float("nan"))
     with pytest.raises(ValueError, match="photometric"):
         write_dicom(p, np.zeros((1, 4, 4), np.uint16), photometric="RGB")
     with pytest.raises(ValueError, match="not a DICOM keyword"):

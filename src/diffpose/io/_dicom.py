@@ -21,6 +21,7 @@ import pydicom
 import pydicom.errors
 from pydicom.dataset import Dataset
 from pydicom.pixels import as_pixel_options, get_decoder, pixel_array
+from pydicom.pixels.utils import get_expected_length
 from pydicom.uid import (
     UID,
     DeflatedExplicitVRLittleEndian,
@@ -259,12 +260,8 @@ def _layout(path: str) -> _Layout:
         else:
             if length == _UNDEFINED:
                 raise _error(path, "uncompressed Pixel Data has an undefined length")
-            frame_bytes = rows * cols * samples * bits // 8 if bits % 8 == 0 else None
-            expected = (
-                n_frames * frame_bytes
-                if frame_bytes is not None
-                else -(-n_frames * rows * cols * samples * bits // 8)
-            )
+            # pydicom's count: it knows 1-bit packing and YBR_FULL_422's 2 samples a pixel.
+            expected = int(get_expected_length(ds, unit="bytes"))
             if length < expected:
                 raise _error(
                     path,

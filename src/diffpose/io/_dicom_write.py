@@ -205,7 +205,8 @@ def write_dicom(
             FrameTimeVector); times are stored relative to the first frame.
         sid_mm, sod_mm: DistanceSourceToDetector and DistanceSourceToPatient, mm.
         primary_angle_deg, secondary_angle_deg: PositionerPrimary/SecondaryAngle **in
-            degrees**, as DICOM stores them.
+            degrees**, as DICOM stores them (primary in [-180, 180], LAO positive; secondary
+            in [-90, 90], cranial positive).
         photometric: "MONOCHROME2" (larger = brighter) or "MONOCHROME1" (larger = darker);
             the values are written as given either way.
         transfer_syntax: one of `TRANSFER_SYNTAXES`: "explicit" (default, uncompressed),
@@ -309,10 +310,17 @@ def write_dicom(
         ds.DistanceSourceToPatient = _ds(_positive("sod_mm", sod_mm))
     if sid_mm is not None and sod_mm is not None and float(sod_mm) > float(sid_mm):
         raise ValueError(f"sod_mm ({sod_mm}) must not exceed sid_mm ({sid_mm})")
+    # DICOM's ranges: primary (LAO+/RAO-) in [-180, 180], secondary (CRA+/CAU-) in [-90, 90].
     if primary_angle_deg is not None:
-        ds.PositionerPrimaryAngle = _ds(_finite("primary_angle_deg", primary_angle_deg))
+        primary = _finite("primary_angle_deg", primary_angle_deg)
+        if not -180.0 <= primary <= 180.0:
+            raise ValueError(f"primary_angle_deg must be in [-180, 180] degrees, got {primary}")
+        ds.PositionerPrimaryAngle = _ds(primary)
     if secondary_angle_deg is not None:
-        ds.PositionerSecondaryAngle = _ds(_finite("secondary_angle_deg", secondary_angle_deg))
+        secondary = _finite("secondary_angle_deg", secondary_angle_deg)
+        if not -90.0 <= secondary <= 90.0:
+            raise ValueError(f"secondary_angle_deg must be in [-90, 90] degrees, got {secondary}")
+        ds.PositionerSecondaryAngle = _ds(secondary)
     _frame_times_tags(ds, frame_time_s, n)
 
     if tsyntax in (ExplicitVRLittleEndian, ImplicitVRLittleEndian):
