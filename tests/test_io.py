@@ -708,9 +708,12 @@ def test_dicom_series_sorted_by_instance_number(tmp_path):
     ds = pydicom.dcmread(tmp_path / "a.dcm")
     del ds.PixelData
     ds.save_as(tmp_path / "DICOMDIR")  # a media index in the folder is not a frame
+    ds.save_as(tmp_path / "report.dcm")  # a non-image object in the series folder
     r = read_radiographs(tmp_path)
     np.testing.assert_array_equal(np.asarray(r.frames), frames)
     assert [os.path.basename(p) for p in r.paths] == ["b.dcm", "d.dcm", "a.dcm", "c.dcm"]
+    assert any("skipped 1 DICOM file(s) without Pixel Data: report.dcm" in n for n in r.notes)
+    assert any("4 different SeriesInstanceUIDs" in n for n in r.notes)
     assert r.geometry_hints.sid_mm == 1000 and r.pixel_spacing_mm == (0.15, 0.15)
     assert r.frame_time_s is None
 
@@ -724,6 +727,24 @@ def test_dicom_series_without_instance_numbers_sorted_by_time_then_name(tmp_path
         _rewrite(p, InstanceNumber=None)
     r = read_radiographs(tmp_path)
     np.testing.assert_array_equal(np.asarray(r.frames), frames)
+
+
+def test_dicom_series_of_multiframe_files_and_no_pixels(tmp_path):
+    frames = _noise((5, 4, 6))
+    write_dicom(tmp_path / "run2.dcm", frames[3:], extra_tags={"InstanceNumber": 2})
+    write_dicom(tmp_path / "run1.dcm", frames[:3], extra_tags={"InstanceNumber": 1})
+    r = read_radiographs(tmp_path)
+    assert r.frames.shape == (5, 4, 6)
+    np.testing.assert_array_equal(r.frames[2:4], frames[2:4])
+    np.testing.assert_array_equal(np.asarray(r.frames), frames)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for name in ("a.dcm", "b.dcm"):
+        ds = pydicom.dcmread(tmp_path / "run1.dcm")
+        del ds.PixelData
+        ds.save_as(empty / name)
+    with pytest.raises(RadiographReadError, match="none of the 2 DICOM files holds pixels"):
+        read_radiographs(empty)
 
 
 def test_dicom_series_with_mismatched_shape(tmp_path):

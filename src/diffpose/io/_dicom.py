@@ -37,6 +37,7 @@ from ._frames import GeometryHints, LazyFrames, Radiographs, RadiographReadError
 
 _PIXEL_DATA = 0x7FE00010
 _FLOAT_PIXEL_DATA = (0x7FE00008, 0x7FE00009)
+_NO_PIXELS = "DICOM file has no Pixel Data (it holds no image)"
 _ITEM = 0xFFFEE000
 _SEQ_DELIM = 0xFFFEE0DD
 _UNDEFINED = 0xFFFFFFFF
@@ -184,19 +185,19 @@ def _layout(path: str) -> _Layout:
             except Exception as exc:
                 raise _error(path, f"corrupt deflated DICOM file ({exc})") from None
             if "PixelData" not in in_memory:
-                raise _error(path, "DICOM file has no Pixel Data (it holds no image)")
+                raise _error(path, _NO_PIXELS)
             ds = in_memory
         else:
             head = f.read(8)
             if len(head) < 8:
-                raise _error(path, "DICOM file has no Pixel Data (it holds no image)")
+                raise _error(path, _NO_PIXELS)
             endian = "<" if tsyntax.is_little_endian else ">"
             group, elem = struct.unpack(f"{endian}HH", head[:4])
             tag = group << 16 | elem
             if tag in _FLOAT_PIXEL_DATA:
                 raise _error(path, "Float/Double Float Pixel Data is not supported for radiographs")
             if tag != _PIXEL_DATA:
-                raise _error(path, "DICOM file has no Pixel Data (it holds no image)")
+                raise _error(path, _NO_PIXELS)
             if tsyntax.is_implicit_VR:
                 (length,) = struct.unpack(f"{endian}L", head[4:])
             else:
@@ -569,9 +570,31 @@ def read_dicom_series(
     paths: list[str], *, invert: bool | None, rescale: bool, natural: Any
 ) -> Radiographs:
     """A folder's DICOM files as one sequence: sorted by InstanceNumber, then
-    AcquisitionTime, then file name (natural order); every file must match the first."""
-    layouts = sorted((_layout(p) for p in paths), key=lambda lay: _series_key(lay, natural))
+    AcquisitionTime, then file name (natural order); every file must match the first.
+
+    DICOM objects without Pixel Data (structured reports, presentation states, ...) are
+    skipped with a note; any other problem with a file raises, naming it."""
+    found: list[_Layout] = []
+    skipped: list[str] = []
+    for p in paths:
+        try:
+            found.append(_layout(p))
+        except RadiographReadError as exc:
+            if not exc.problem.startswith(_NO_PIXELS):
+                raise
+            skipped.append(os.path.basename(p))
+    if not found:
+        raise _error(
+            os.path.dirname(paths[0]) or ".", f"none of the {len(paths)} DICOM files holds pixels"
+        )
+    layouts = sorted(found, key=lambda lay: _series_key(lay, natural))
     notes: list[str] = []
+    if skipped:
+        shown = ", ".join(skipped[:5]) + (", ..." if len(skipped) > 5 else "")
+        notes.append(f"skipped {len(skipped)} DICOM file(s) without Pixel Data: {shown}")
+    series_uids = {str(lay.ds.get("SeriesInstanceUID", "")) for lay in layouts}
+    if len(series_uids) > 1:
+        notes.append(f"the files belong to {len(series_uids)} different SeriesInstanceUIDs")
     plans = [_pixel_plan(lay, invert=invert, rescale=rescale, notes=notes) for lay in layouts]
     first, plan0 = layouts[0], plans[0]
     for lay, plan in zip(layouts[1:], plans[1:]):
