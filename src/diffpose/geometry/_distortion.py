@@ -46,17 +46,21 @@ def _as_float(x):
     return a if jnp.issubdtype(a.dtype, jnp.floating) else a.astype(jnp.result_type(float))
 
 
-def _newton_inverse(forward, target, steps: int, tol):
+def _newton_inverse(forward, target, steps: int, tol, scale=1.0):
     """Solve `forward(x) = target` per point `(…,2)` by Newton from `x = target`.
 
-    A fixed number of steps (jit/vmap-able). Points where the final mismatch exceeds `tol`
-    (no inverse nearby: beyond the fold of a strongly distorting model) become NaN.
+    A fixed number of steps (jit/vmap-able). Points where the final mismatch exceeds
+    `tol (scale + max|target|)` (`scale`: the size of the numbers the model adds, for rounding)
+    (no inverse nearby: beyond the fold of a strongly distorting model), or whose solution is
+    a mirrored pre-image beyond the fold (the Jacobian there has an eigenvalue with negative
+    real part), become NaN.
     """
     target = jnp.asarray(target)
     flat = target.reshape(-1, 2)
 
     def one(t):
         jac = jax.jacfwd(forward)
+        t = t.astype(jnp.result_type(t, forward(t)))
 
         def step(x, _):
             f = forward(x) - t
@@ -70,14 +74,20 @@ def _newton_inverse(forward, target, steps: int, tol):
             return x - dx, None
 
         x, _ = jax.lax.scan(step, t, None, length=steps)
-        good = jnp.all(jnp.abs(forward(x) - t) <= tol * (1.0 + jnp.abs(t)))
+        j = jac(x)
+        # Only the branch connected to the identity counts: beyond a fold the map has further,
+        # mirrored pre-images (Jacobian eigenvalues with negative real part) that are not the
+        # physical point.
+        det = j[0, 0] * j[1, 1] - j[0, 1] * j[1, 0]
+        good = (jnp.all(jnp.abs(forward(x) - t) <= tol * (scale + jnp.max(jnp.abs(t))))
+                & (det > 0) & (j[0, 0] + j[1, 1] > 0))
         return jnp.where(good, x, jnp.nan)
 
     return jax.vmap(one)(flat).reshape(target.shape)
 
 
 def _tol(dtype):
-    return 1e-10 if dtype == jnp.float64 else 1e-4
+    return 1e-10 if dtype == jnp.float64 else 1e-5
 
 
 class BrownConrady(eqx.Module):
@@ -213,8 +223,8 @@ class IntensifierDistortion(eqx.Module):
         c = _as_float(centre_px)
         r = _as_float(radius_px)
         k, s = _as_float(jnp.asarray(k).reshape(-1)), _as_float(jnp.asarray(s).reshape(-1))
-        p = jnp.zeros(0) if p is None else _as_float(jnp.asarray(p).reshape(-1))
-        dtype = jnp.result_type(c, r, k, s, p)
+        dtype = jnp.result_type(c, r, k, s, *(() if p is None else (_as_float(p),)))
+        p = jnp.zeros(0, dtype) if p is None else _as_float(jnp.asarray(p).reshape(-1))
         if c.shape != (2,):
             raise ValueError(f"IntensifierDistortion: centre_px must be (u, v); got shape "
                              f"{c.shape}.")
@@ -278,7 +288,8 @@ class IntensifierDistortion(eqx.Module):
         """Recorded pixels `(…,2)` → ideal pixels, by `steps` Newton iterations (NaN where the
         model has no inverse within reach)."""
         px = jnp.asarray(pixels)
-        return _newton_inverse(self.distort, px, steps, _tol(px.dtype))
+        scale = jnp.max(jnp.abs(self.centre_px)) + self.radius_px
+        return _newton_inverse(self.distort, px, steps, _tol(px.dtype), scale)
 
     def distort_projection(self, ideal_px, focal_px=None, principal_point_px=None):
         """Same as `distort` (the intensifier acts on pixels; the intrinsics are not used)."""
