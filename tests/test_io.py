@@ -390,7 +390,7 @@ def test_bits_stored_below_allocated_masks_high_bits(tmp_path):
 
 def test_signed_pixels(tmp_path):
     signed = np.random.default_rng(3).integers(-2000, 2000, (2, 4, 5)).astype(np.int16)
-    path = write_dicom(tmp_path / "s.dcm", np.zeros((2, 4, 5), np.uint16))
+    path = write_dicom(tmp_path / "s.dcm", np.zeros((2, 4, 5), np.uint16), allow_blank=True)
     ds = pydicom.dcmread(path)
     ds.PixelRepresentation = 1
     ds.BitsStored, ds.HighBit = 12, 11
@@ -409,7 +409,7 @@ def test_rgb_and_ybr_jpeg_frames_become_grey(tmp_path):
         buf = io.BytesIO()
         Image.fromarray(frame, "RGB").save(buf, format="JPEG", quality=95)
         fragments.append(buf.getvalue())
-    path = write_dicom(tmp_path / "c.dcm", np.zeros((2, 32, 40), np.uint8))
+    path = write_dicom(tmp_path / "c.dcm", np.zeros((2, 32, 40), np.uint8), allow_blank=True)
     ds = pydicom.dcmread(path)
     ds.file_meta.TransferSyntaxUID = pydicom.uid.JPEGBaseline8Bit
     ds.SamplesPerPixel, ds.PlanarConfiguration = 3, 0
@@ -515,7 +515,7 @@ def test_jpeg_lossless_process14_multiframe(tmp_path, fragments, bot):
     # fragment per frame, frames split over two fragments with and without a Basic Offset Table.
     frames = _noise((3, 24, 30), top=4095)
     frames[1, 4, :] = 4095
-    path = write_dicom(tmp_path / "ll.dcm", np.zeros_like(frames), bits_stored=12)
+    path = write_dicom(tmp_path / "ll.dcm", np.zeros_like(frames), bits_stored=12, allow_blank=True)
     ds = pydicom.dcmread(path)
     ds.file_meta.TransferSyntaxUID = pydicom.uid.JPEGLosslessSV1
     codestreams = [_jpeg_lossless_sv1(f, 12) for f in frames]
@@ -622,32 +622,39 @@ def test_write_dicom_rejects_bad_input(tmp_path):
     with pytest.raises(ValueError, match="non-empty"):
         write_dicom(p, np.zeros((0, 4, 4), np.uint16))
     with pytest.raises(ValueError, match="unknown transfer_syntax"):
-        write_dicom(p, np.zeros((1, 4, 4), np.uint16), transfer_syntax="mpeg")
+        write_dicom(p, _noise((1, 4, 4)), transfer_syntax="mpeg")
     with pytest.raises(TypeError, match="8-bit"):
-        write_dicom(p, np.zeros((1, 4, 4), np.uint16), transfer_syntax="jpeg-baseline")
+        write_dicom(p, _noise((1, 4, 4)), transfer_syntax="jpeg-baseline")
     with pytest.raises(ValueError, match="needs more than 10 bits"):
         write_dicom(p, np.full((1, 4, 4), 2000, np.uint16), bits_stored=10)
     with pytest.raises(ValueError, match="pixel_spacing_mm"):
-        write_dicom(p, np.zeros((1, 4, 4), np.uint16), pixel_spacing_mm=(0.2, -1))
+        write_dicom(p, _noise((1, 4, 4)), pixel_spacing_mm=(0.2, -1))
     with pytest.raises(ValueError, match="strictly increasing"):
-        write_dicom(p, np.zeros((3, 4, 4), np.uint16), frame_time_s=[0, 0.1, 0.1])
+        write_dicom(p, _noise((3, 4, 4)), frame_time_s=[0, 0.1, 0.1])
     with pytest.raises(ValueError, match=r"shape \(3,\)"):
-        write_dicom(p, np.zeros((3, 4, 4), np.uint16), frame_time_s=[0, 0.1])
+        write_dicom(p, _noise((3, 4, 4)), frame_time_s=[0, 0.1])
     with pytest.raises(ValueError, match="sid_mm"):
-        write_dicom(p, np.zeros((1, 4, 4), np.uint16), sid_mm=0)
+        write_dicom(p, _noise((1, 4, 4)), sid_mm=0)
     with pytest.raises(ValueError, match="must not exceed"):
-        write_dicom(p, np.zeros((1, 4, 4), np.uint16), sid_mm=900, sod_mm=1000)
+        write_dicom(p, _noise((1, 4, 4)), sid_mm=900, sod_mm=1000)
     with pytest.raises(ValueError, match=r"primary_angle_deg must be in \[-180, 180\]"):
-        write_dicom(p, np.zeros((1, 4, 4), np.uint16), primary_angle_deg=200)
+        write_dicom(p, _noise((1, 4, 4)), primary_angle_deg=200)
     with pytest.raises(ValueError, match="secondary_angle_deg must be in"):
-        write_dicom(p, np.zeros((1, 4, 4), np.uint16), secondary_angle_deg=-91)
+        write_dicom(p, _noise((1, 4, 4)), secondary_angle_deg=-91)
     with pytest.raises(ValueError, match="must be finite"):
-        write_dicom(p, np.zeros((1, 4, 4), np.uint16), primary_angle_deg=float("nan"))
+        write_dicom(p, _noise((1, 4, 4)), primary_angle_deg=float("nan"))
     with pytest.raises(ValueError, match="photometric"):
-        write_dicom(p, np.zeros((1, 4, 4), np.uint16), photometric="RGB")
+        write_dicom(p, _noise((1, 4, 4)), photometric="RGB")
     with pytest.raises(ValueError, match="not a DICOM keyword"):
-        write_dicom(p, np.zeros((1, 4, 4), np.uint16), extra_tags={"NoSuchTag": 1})
+        write_dicom(p, _noise((1, 4, 4)), extra_tags={"NoSuchTag": 1})
+    with pytest.raises(ValueError, match="every frame is constant.*allow_blank=True"):
+        write_dicom(p, np.ones((3, 4, 4), np.uint16))
     assert not p.exists()
+    mixed = _noise((3, 4, 4))
+    mixed[1] = 0  # one blank frame among real ones is data, not a mistake
+    np.testing.assert_array_equal(np.asarray(read_radiographs(write_dicom(p, mixed)).frames), mixed)
+    blank = write_dicom(tmp_path / "blank.dcm", np.zeros((2, 4, 4), np.uint8), allow_blank=True)
+    assert blank_frames(read_radiographs(blank).frames).all()
 
 
 def test_write_dicom_encoder_failure_is_explained(tmp_path):

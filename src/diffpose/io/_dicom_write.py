@@ -187,6 +187,7 @@ def write_dicom(
     j2k_compression_ratio: float = 10.0,
     manufacturer: str = "diffpose",
     extra_tags: Mapping[str, Any] | None = None,
+    allow_blank: bool = False,
 ) -> Path:
     """Write `(T, H, W)` frames as one multi-frame X-Ray Angiographic Image DICOM file.
 
@@ -217,14 +218,18 @@ def write_dicom(
         bits_stored: BitsStored (default 8 or 16 from the dtype); every value must fit.
         manufacturer: Manufacturer tag.
         extra_tags: more attributes by DICOM keyword (e.g. `{"PatientID": "K01"}`), set last.
+        allow_blank: write a stack in which every frame is constant (all black, saturated or
+            one grey level). By default that is refused as a likely scaling mistake; single
+            blank frames among real ones are always written (see `blank_frames`).
 
     Returns:
         The path written.
 
     Raises:
         TypeError/ValueError: frames that are not a non-empty `(T, H, W)` uint8/uint16 stack,
-            values above `bits_stored`, bad geometry or timing values, an unknown
-            `transfer_syntax` or a 16-bit stack for "jpeg-baseline".
+            values above `bits_stored`, every frame constant (unless `allow_blank`), bad
+            geometry or timing values, an unknown `transfer_syntax` or a 16-bit stack for
+            "jpeg-baseline".
         RuntimeError: the encoder for the requested syntax is not installed, or it failed on
             a frame (the message names the frame).
 
@@ -250,10 +255,18 @@ def write_dicom(
     stored = bits_allocated if bits_stored is None else int(bits_stored)
     if not 1 <= stored <= bits_allocated:
         raise ValueError(f"bits_stored must be in [1, {bits_allocated}] for {dtype}, got {stored}")
-    if stored < bits_allocated:
-        peak = max(int(np.asarray(frames[i]).max()) for i in range(n))
-        if peak >= 1 << stored:
-            raise ValueError(f"frames hold the value {peak}, which needs more than {stored} bits")
+    # One pass over the frames (a lazy input is decoded once more here, frame by frame).
+    ranges = [(int(f.min()), int(f.max())) for f in (np.asarray(frames[i]) for i in range(n))]
+    peak = max(hi for _, hi in ranges)
+    if peak >= 1 << stored:
+        raise ValueError(f"frames hold the value {peak}, which needs more than {stored} bits")
+    if not allow_blank and all(hi == lo for lo, hi in ranges):
+        raise ValueError(
+            f"every frame is constant (frame 0: every pixel is {ranges[0][0]}): "
+            "nothing to image. A float image in [0, 1] cast straight to an integer type does "
+            "this; scale it first (e.g. np.round(x * 4095).astype(np.uint16)), or pass "
+            "allow_blank=True to write blank frames on purpose"
+        )
     if not 1 <= int(jpeg_quality) <= 100:
         raise ValueError(f"jpeg_quality must be in [1, 100], got {jpeg_quality}")
     if int(near_lossless_error) < 1:
