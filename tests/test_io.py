@@ -547,6 +547,16 @@ def test_truncated_native_and_compressed(tmp_path):
             read_radiographs(path)
 
 
+def test_file_truncated_after_opening(tmp_path):
+    frames = _noise((3, 20, 20))
+    path = write_dicom(tmp_path / "late.dcm", frames)
+    r = read_radiographs(path)
+    path.write_bytes(path.read_bytes()[:-500])
+    np.testing.assert_array_equal(r.frames[0], frames[0])
+    with pytest.raises(RadiographReadError, match="late.dcm: file is truncated inside frame 2"):
+        r.frames[2]
+
+
 def test_not_dicom_and_not_image(tmp_path):
     text = tmp_path / "notes.txt"
     text.write_text("not an image at all\n" * 20)

@@ -440,12 +440,15 @@ def _pixel_plan(
     return _Pixels(dtype, colour, mask, do_invert, (1 << stored) - 1, signed, slope, intercept)
 
 
-def _postprocess(arr: np.ndarray, plan: _Pixels, base: np.dtype[Any]) -> np.ndarray:
+def _postprocess(
+    arr: np.ndarray, plan: _Pixels, base: np.dtype[Any], owned: bool = False
+) -> np.ndarray:
+    """Stored values → returned values; `owned` = `arr` is a fresh array we may modify."""
     if plan.colour:
         grey = np.rint(arr[..., :3].astype(np.float32) @ _LUMA)
         info = np.iinfo(base)
         arr = np.clip(grey, info.min, info.max).astype(base)
-    else:
+    elif not (owned and arr.dtype == base and arr.flags.writeable):
         arr = np.array(arr, dtype=base, copy=True)
     if plan.mask is not None:
         np.bitwise_and(arr, plan.mask, out=arr)
@@ -472,6 +475,29 @@ def _frame_reader(layout: _Layout, plan: _Pixels) -> Callable[[int], np.ndarray]
         with open(layout.path, "rb") as f:
             f.seek(layout.value_offset)
             return decoder.as_array(f, index=i, decoding_plugin=plugin, **layout.opts)[0]
+
+    # Plain little-endian grey data: read the frame's bytes straight into its array (no
+    # pydicom decode runner per frame; several times faster for small frames).
+    bits_ok = bits in (8, 16, 32)
+    simple = layout.in_memory is None and not tsyntax.is_encapsulated and bits_ok
+    simple = simple and tsyntax.is_little_endian and not plan.colour
+    frame_bytes = layout.rows * layout.cols * max(bits, 8) // 8
+    little = base.newbyteorder("<")
+
+    def read_native(i: int) -> np.ndarray:
+        out = np.empty((layout.rows, layout.cols), dtype=little)
+        try:
+            with open(layout.path, "rb") as f:
+                f.seek(layout.value_offset + i * frame_bytes)
+                got = f.readinto(memoryview(out).cast("B"))
+        except OSError as exc:
+            raise _error(layout.path, f"cannot read frame {i} ({exc})") from None
+        if got != frame_bytes:
+            raise _error(layout.path, f"file is truncated inside frame {i}")
+        return _postprocess(out.astype(base, copy=False), plan, base, owned=True)
+
+    if simple:
+        return read_native
 
     def read(i: int) -> np.ndarray:
         try:
