@@ -28,7 +28,7 @@ import numpy as np
 from ..estimate._camera import MIN_DEPTH_MM, Camera
 from ..estimate._fit import DETECTOR_DOF_NAMES
 from ..estimate._validate import check_positive_scalar
-from ..geometry import Pose, RigidBody, XrayGeometry
+from ..geometry import Pose, RigidBody, XrayGeometry, depth_mm
 from ..geometry._so3 import matrix_from_quat, quat_from_rotvec, quat_multiply, skew
 
 DOF_NAMES = DETECTOR_DOF_NAMES
@@ -62,13 +62,13 @@ def _check_common(poses, geometry, where: str):
                         f"{type(geometry).__name__}.")
 
 
-def _information(q, t, markers, cam: Camera):
-    """`JᵀJ (6,6)` of the reprojection at one pose for unit noise, in the tangent of
-    `Pose.retract`, written with small matrix products.
+def _jacobian(q, t, markers, cam: Camera):
+    """`J (2n, 6)` of the reprojection at one pose (all u rows, then all v rows), in the
+    tangent of `Pose.retract`, written with small matrix products.
 
-    The same quantity as `estimate._camera.information`, whose unrolled scalar form is fast to
-    run but compiles slowly under reverse-mode differentiation (minutes for `jax.grad` of a
-    batch); design needs the gradient, so it uses this form.
+    `JᵀJ` is `estimate._camera.information`, whose unrolled scalar form is fast to run but
+    compiles slowly under reverse-mode differentiation (minutes for `jax.grad` over a batch of
+    poses); the design needs that gradient, so it uses this form.
     """
     rb = markers @ matrix_from_quat(q).T  # (n,3) R b, world axes
     c = (rb + (t - cam.source)) @ cam.frame.T  # (n,3) detector coordinates
@@ -79,27 +79,33 @@ def _information(q, t, markers, cam: Camera):
     fr = cam.frame
     gu = (cam.f[0] * iz * front)[:, None] * (fr[0][None] - x[:, None] * fr[2][None])
     gv = (cam.f[1] * iz * front)[:, None] * (fr[1][None] - y[:, None] * fr[2][None])
-    jac = jnp.concatenate([jnp.concatenate([jnp.cross(rb, gu), gu], axis=-1),
-                           jnp.concatenate([jnp.cross(rb, gv), gv], axis=-1)], axis=0)
-    return jac.T @ jac
+    return jnp.concatenate([jnp.concatenate([jnp.cross(rb, gu), gu], axis=-1),
+                            jnp.concatenate([jnp.cross(rb, gv), gv], axis=-1)], axis=0)
 
 
 def _sd_one(q, t, markers, cam: Camera, reference):
     """Unit-noise SDs `(6,)` on the detector axes at one pose."""
-    info = _information(q, t, markers, cam)
+    jac = _jacobian(q, t, markers, cam)
     # A reference point p moves by δω × (R p) + δt under Pose.retract's increment.
     rp = matrix_from_quat(q) @ reference
-    eye, zero = jnp.eye(3, dtype=info.dtype), jnp.zeros((3, 3), info.dtype)
+    dtype = jac.dtype
+    eye, zero = jnp.eye(3, dtype=dtype), jnp.zeros((3, 3), dtype)
     to_point = jnp.block([[eye, zero], [-skew(rp), eye]])
     f = cam.frame
     rows = jnp.block([[f, zero], [zero, f]]) @ to_point  # (6,6): one row per reported DOF
-    # diag(A Σ Aᵀ) with Σ = info⁻¹, by a Cholesky solve; a (numerically) singular information
-    # matrix gives huge or inf variances, never NaN, thanks to the clamp below.
-    chol = jnp.linalg.cholesky(info + jnp.eye(6, dtype=info.dtype) *
-                               (jnp.finfo(info.dtype).eps * jnp.trace(info)))
-    half = jax.scipy.linalg.solve_triangular(chol, rows.T, lower=True)
+    # diag(A (JᵀJ)⁻¹ Aᵀ) = column norms of R⁻ᵀ Aᵀ with J = QR. QR instead of the normal
+    # equations: the out-of-plane column of J is ~100× weaker than the others, and squaring
+    # that condition number loses float32 entirely. Columns are scaled to unit norm first.
+    # A ridge of eps^(3/4) on the column-scaled problem (whose singular values are O(0.1-1)
+    # for usable layouts) keeps R invertible, so a degenerate layout gives huge, not NaN, SDs
+    # and finite gradients (a smaller ridge overflows the gradient of the QR); its effect on
+    # the variances is ~eps^1.5 relative, i.e. invisible.
+    sq = jnp.sum(jac * jac, axis=0)
+    scale = jnp.sqrt(jnp.where(sq > 0, sq, 1.0))  # a zero column (a line of beads) stays 0
+    ridge = float(np.finfo(dtype).eps) ** 0.75 * jnp.eye(6, dtype=dtype)
+    r = jnp.linalg.qr(jnp.concatenate([jac / scale, ridge]), mode="r")
+    half = jax.scipy.linalg.solve_triangular(r.T, (rows / scale).T, lower=True)
     var = jnp.sum(half * half, axis=0)
-    var = jnp.where(jnp.isfinite(var), var, jnp.inf)
     return jnp.sqrt(jnp.maximum(var, jnp.finfo(var.dtype).tiny))
 
 
@@ -137,8 +143,12 @@ def detector_sd(body_or_markers, poses: Pose, geometry: XrayGeometry, sigma_px, 
     batch = poses.batch_shape
     q = poses.quaternion_wxyz.astype(dtype).reshape(-1, 4)
     t = poses.translation_mm.astype(dtype).reshape(-1, 3)
-    sd = jax.vmap(lambda qi, ti: _sd_one(qi, ti, markers, cam, ref))(q, t)
-    return (sigma * sd).reshape(batch + (6,))
+    return (sigma * _sd_batch(q, t, markers, cam, ref)).reshape(batch + (6,))
+
+
+@jax.jit
+def _sd_batch(q, t, markers, cam, ref):
+    return jax.vmap(lambda qi, ti: _sd_one(qi, ti, markers, cam, ref))(q, t)
 
 
 def out_of_plane_sd(body_or_markers, poses: Pose, geometry: XrayGeometry, sigma_px, *,
@@ -322,10 +332,13 @@ def error_budget(body: RigidBody, poses: Pose, geometry: XrayGeometry, sigma_px,
     sd_fn = jax.jit(lambda m, p, s: detector_sd(m, p, geometry, s, reference_mm=reference_mm))
 
     def mean_sd(m, p, s=sigma):
+        if not bool(jnp.all(depth_mm(geometry, p.apply(jnp.asarray(m))) > MIN_DEPTH_MM)):
+            raise ValueError("error_budget: some markers are on or behind the source plane at "
+                             "some pose (check the poses, or the depths_mm lever).")
         sd = np.asarray(sd_fn(jnp.asarray(m), p, s)).reshape(-1, 6)
         if not np.all(np.isfinite(sd)):
-            raise ValueError("error_budget: the bound is not finite at some pose (markers on "
-                             "or behind the source plane, or a degenerate layout).")
+            raise ValueError("error_budget: the bound is not finite at some pose (a degenerate "
+                             "layout).")
         return sd.mean(0)
 
     baseline = mean_sd(markers, poses)
@@ -412,6 +425,11 @@ def monte_carlo_sd(body: RigidBody, poses: Pose, geometry: XrayGeometry, sigma_p
     sigma = check_positive_scalar(sigma_px, "sigma_px", allow_none=False)
     if not isinstance(trials, numbers.Integral) or isinstance(trials, bool) or trials < 2:
         raise ValueError(f"monte_carlo_sd: trials must be an integer >= 2; got {trials!r}.")
+    if reference_mm is not None:
+        ref = np.asarray(reference_mm, dtype=np.float64)
+        if ref.shape != (3,) or not np.all(np.isfinite(ref)):
+            raise ValueError(f"monte_carlo_sd: reference_mm must be a finite (3,) point; got "
+                             f"shape {ref.shape}.")
     flat = Pose(poses.quaternion_wxyz.reshape(-1, 4), poses.translation_mm.reshape(-1, 3))
     num_poses = flat.batch_shape[0]
     clean = np.asarray(project(geometry, flat.apply(body.markers_mm)))
@@ -421,12 +439,8 @@ def monte_carlo_sd(body: RigidBody, poses: Pose, geometry: XrayGeometry, sigma_p
                  jnp.tile(flat.translation_mm, (trials, 1)))
     fit = solve_sequence(body, noisy.reshape((-1,) + clean.shape[1:]), geometry,
                          init=truth if init_at_truth else None, sigma_px=sigma)
-    err = np.asarray(truth.local(fit.pose))
+    err = np.array(truth.local(fit.pose))
     if reference_mm is not None:
-        ref = np.asarray(reference_mm, dtype=np.float64)
-        if ref.shape != (3,):
-            raise ValueError(f"monte_carlo_sd: reference_mm must have shape (3,); got "
-                             f"{ref.shape}.")
         r_est = np.asarray(fit.pose.rotation_matrix())
         r_true = np.asarray(truth.rotation_matrix())
         err[:, 3:] += (r_est - r_true) @ ref
