@@ -10,8 +10,9 @@ temporary folder and measures, in the same process:
 * the baseline `pydicom.dcmread(path).pixel_array` (eager: file bytes + array), whose
   throughput and peak memory the lazy numbers are divided by.
 
-Peak memory is measured with `tracemalloc` (NumPy and Python buffers are traced; a decoder's
-internal C scratch memory is not). Run, e.g.:
+Times are measured untraced; peak memory is measured in a second run of each step with
+`tracemalloc` (NumPy and Python buffers are traced; a decoder's internal C scratch memory is
+not). Run, e.g.:
 
     python benchmarks/bench_io.py                    # 300 frames of 1000 x 1000 (600 MB cine)
     python benchmarks/bench_io.py --frames 60 --syntax explicit rle
@@ -47,15 +48,23 @@ def synthetic_cine(n, rows, cols, seed=0):
     return out
 
 
-def _peak(fn):
+def _timed(fn):
     gc.collect()
-    tracemalloc.start()
     t0 = time.perf_counter()
     result = fn()
-    dt = time.perf_counter() - t0
-    _, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
-    return result, dt, peak
+    return result, time.perf_counter() - t0
+
+
+def _peak(fn):
+    """Peak traced memory of `fn()` (a separate run: tracing slows large allocations)."""
+    gc.collect()
+    tracemalloc.start()
+    try:
+        fn()
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    return peak
 
 
 def bench(path, n, cine_bytes):
@@ -72,12 +81,13 @@ def bench(path, n, cine_bytes):
     def baseline():
         return pydicom.dcmread(path).pixel_array
 
-    _, t_it, p_it = _peak(iterate)
-    arr, t_arr, p_arr = _peak(to_array)
-    ref, t_ref, p_ref = _peak(baseline)
+    _, t_it = _timed(iterate)
+    arr, t_arr = _timed(to_array)
+    ref, t_ref = _timed(baseline)
     if not np.array_equal(arr.reshape(ref.shape), ref):
         raise SystemExit(f"{path}: lazy frames differ from pydicom's pixel_array")
     del arr, ref
+    p_it, p_arr, p_ref = _peak(iterate), _peak(to_array), _peak(baseline)
     return {
         "iter fps": n / t_it,
         "asarray fps": n / t_arr,
