@@ -34,6 +34,9 @@ class PoseFit(eqx.Module):
       mirror solution); compare with `pose` where the status is `AMBIGUOUS`.
     - `smoothing (6,)`: for `solve_smoothed`, the motion prior's acceleration noise densities
       used (detector axes); `None` for per-frame solves.
+    - `nonlinearity (…,)`: set by [`check_linearisation`][diffpose.estimate._information.
+      check_linearisation] (else `None`): the largest relative departure of the cost at the
+      covariance's ±2σ principal points from the quadratic prediction.
     """
 
     pose: Pose
@@ -49,6 +52,7 @@ class PoseFit(eqx.Module):
     alternative: Pose
     alternative_cost: jnp.ndarray
     smoothing: jnp.ndarray | None = None
+    nonlinearity: jnp.ndarray | None = None
 
     @property
     def ok(self) -> jnp.ndarray:
@@ -73,7 +77,8 @@ class PoseFit(eqx.Module):
         leaves = {name: getattr(self, name) for name in self.__dataclass_fields__}
         out = {}
         for name, value in leaves.items():
-            out[name] = value if name in ("sigma_px", "smoothing") else value[index]
+            keep = name in ("sigma_px", "smoothing") or value is None
+            out[name] = value if keep else value[index]
         return PoseFit(**out)
 
     def covariance_detector(self, geometry: XrayGeometry) -> jnp.ndarray:

@@ -21,6 +21,7 @@ class Status(enum.IntEnum):
     HIGH_RESIDUAL = 5
     AMBIGUOUS = 6
     INTERPOLATED = 7
+    NONLINEAR = 8
 
     @property
     def message(self) -> str:
@@ -42,6 +43,10 @@ _MESSAGES = {
     "solution of a near-planar layout); see PoseFit.alternative",
     Status.INTERPOLATED: "no usable markers in this frame: the pose is bridged by the motion "
     "prior of solve_smoothed (its covariance says how well)",
+    Status.NONLINEAR: "the linearisation is poor (few beads or large noise): the cost at the "
+    "covariance's 2-sigma points departs from the quadratic prediction by more than the "
+    "threshold, so the covariance and its confidence regions are not calibrated; sample the "
+    "posterior (sample_posterior) for this frame (set only by check_linearisation)",
 }
 
 
