@@ -53,14 +53,14 @@ def test_integrated_attenuation_is_proportional_to_volume(radius):
     np.testing.assert_allclose(volume, 4.0 / 3.0 * np.pi * radius ** 3, rtol=5e-3)
 
 
-@pytest.mark.parametrize("ss", [5, 8])
-def test_noise_free_centroid_is_projected_centre(ss):
+@pytest.mark.parametrize("radius_mm", [0.2, 0.3, 0.5, 0.8])  # 1.5, 2.2, 3.7, 5.9 px
+def test_noise_free_centroid_is_projected_centre(radius_mm):
     rng = np.random.default_rng(3)
-    params = dataclasses.replace(CLEAN, supersample=ss)
+    params = dataclasses.replace(CLEAN, psf_sigma_px=0.5)
     errs = []
     for _ in range(12):
         uv = rng.uniform([40, 40], [200, 160])
-        r = Renderer(GEOM, [single_bead(uv)], params)
+        r = Renderer(GEOM, [single_bead(uv, radius=radius_mm)], params)
         w = absorption(r)
         errs.append(centroid(w) - r.truth["bead"].centres_px[0, 0])
         np.testing.assert_allclose(r.truth["bead"].centres_px[0, 0], uv, atol=1e-9)
@@ -126,7 +126,7 @@ def test_bit_depth_range(bits):
 
 
 @pytest.mark.parametrize("exact", [False, True])
-@pytest.mark.parametrize("dose", [100.0, 2000.0])
+@pytest.mark.parametrize("dose", [10.0, 100.0, 2000.0])
 def test_noise_variance_follows_dose(dose, exact):
     sigma_e = 3.0
     params = dataclasses.replace(CLEAN, polarity="dark", photons_per_pixel=dose,
@@ -320,3 +320,17 @@ def test_image_intensifier_preset_is_dark_on_texture_in_circle():
     # textured background: strong local variation inside the field
     patch = cv2.GaussianBlur(img[200:280, 200:280], (0, 0), 1.0)
     assert patch.std() > 3.0
+
+
+def test_low_counts_follow_poisson_skew():
+    # Below 30 photons a pixel the default draws exact Poisson counts: third central moment λ
+    # (a Gaussian would give 0). 160k pixels: SE of the third moment ≈ 0.8.
+    geom = dp.XrayGeometry.from_sid(1100.0, 0.2, (400, 400))
+    lam = 10.0
+    params = dataclasses.replace(CLEAN, polarity="dark", photons_per_pixel=lam,
+                                 electronic_noise=1.0)
+    r = Renderer(geom, [single_bead((5.0, 5.0), geometry=geom)], params, seed=11)
+    counts = r.frame(0).astype(np.float64)[20:, 20:] / params.digital_per_photon
+    x = counts - counts.mean()
+    assert abs((x ** 3).mean() - lam) < 4.0
+    assert abs((x ** 2).mean() - (lam + 1.0)) < 0.2

@@ -33,6 +33,7 @@ MU_PER_MM = {
     "tantalum": 5.7,
     "tungsten_carbide": 5.5,
     "stainless_steel": 0.95,
+    "acrylic": 0.024,
 }
 
 

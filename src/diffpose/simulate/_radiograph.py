@@ -13,11 +13,13 @@ differentiated). Physics per frame, for every pixel of the detector:
    around each bead is rendered. Overlapping beads multiply their pixel transmissions.
 2. **Background**: `exp(−A)` with `A` the anatomy-like attenuation of `_anatomy` (a static
    texture plus bone/soft-tissue capsules that move with the bodies).
-3. **Detector**: Gaussian PSF (`psf_sigma_px`), uniform scatter / veiling glare (a fraction
+3. **Detector**: Gaussian PSF (`psf_sigma_px`, applied to the beads' ray samples before the
+   pixels integrate them; the background is smooth), uniform scatter / veiling glare (a fraction
    of the mean primary), vignetting `1 − vignetting · (ρ/ρ_field)²`, circular field (outside:
    a constant level), optional image-intensifier distortion (`IntensifierDistortion`).
-4. **Noise**: quantum noise with variance equal to the expected photon count (Gaussian with
-   the Poisson variance by default, exact Poisson on request) plus electronic noise.
+4. **Noise**: quantum noise with variance equal to the expected photon count (Poisson; drawn as
+   a Gaussian with the Poisson variance where a pixel expects ≥ 30 photons, unless
+   `exact_poisson`) plus Gaussian electronic noise.
 5. **Response**: linear in the photon count (`polarity="dark"`: beads dark, the raw
    intensifier/camera image) or inverted (`polarity="bright"`: beads bright, as flat-panel
    displays show them); optional log response; quantised to `bit_depth` bits.
@@ -30,8 +32,9 @@ the geodesic, translation linearly).
 **Truth.** `BeadTruth.centres_px` is the perspective projection (`project`) of each bead
 centre at the frame time (mid-exposure), passed through the distortion when there is one. The
 centroid of a rendered sphere differs from the projection of its centre by less than 1e-4 px
-at these magnifications (second-order perspective terms, `~ f x r² / z³`) plus the pixel
-quadrature error (< 0.005 px with the default 5 × 5 rays a pixel); under motion blur with
+at these magnifications (second-order perspective terms, `~ f x r² / z³`) plus the ray
+quadrature error (< 0.006 px for radii of 1.5-6 px with the default PSF, measured by
+`tests/test_radiograph.py`); under motion blur with
 constant velocity the blurred bead's centroid is the mid-exposure position. With an
 intensifier distortion the distortion's Jacobian varies across the bead, which moves the
 centroid of a 1 mm bead by up to ~0.02 px near the edge of a 6 % pincushion.
@@ -58,7 +61,12 @@ from ._knee import KneeSequence
 
 _BIT_DEPTHS = (8, 10, 12, 16)
 _BUCKETS = (3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 40, 48, 64, 80, 96, 128, 160, 192, 256)
-_MARGIN_PX = 256  # canvas margin of the moving-anatomy images (bones entering the field)
+_MARGIN_PX = 256
+# Below this expected count a pixel's quantum noise is drawn from the exact Poisson law.
+_GAUSS_MIN_PHOTONS = 30.0
+# Rays per pixel along each axis are raised to ceil(_SS_RADIUS_PX / radius_px) (at most 12)
+# for shadows smaller than a 1 mm bead at the knee's magnification.
+_SS_RADIUS_PX = 18.5  # canvas margin of the moving-anatomy images (bones entering the field)
 
 
 def _real(value, name: str, *, lo=None, hi=None, lo_open=False) -> float:
@@ -87,13 +95,18 @@ class ImagingParams:
         photons_per_pixel: expected photon count per pixel of the unattenuated beam at the
             field centre (the dose; quantum noise SD is its square root).
         electronic_noise: SD of the additive electronic noise, in photon-equivalent units.
-        exact_poisson: draw exact Poisson counts (about 15× slower) instead of the Gaussian
-            with the Poisson variance (indistinguishable above ~20 photons a pixel).
+        exact_poisson: draw exact Poisson counts everywhere (about 10× slower). By default
+            pixels expecting 30 photons or more get a Gaussian with the Poisson variance
+            (indistinguishable from Poisson there) and the others exact Poisson counts.
         exposure_s: exposure time per frame, seconds (motion blur); 0 for none.
         motion_samples: sub-exposures per frame; `None` picks one per 0.5 px of the fastest
             bead's motion during the exposure (1 to 16).
         psf_sigma_px: SD of the detector's Gaussian point-spread function, pixels (0: none).
-        supersample: rays per pixel along each axis (partial-volume edges), 1 to 8.
+        supersample: rays per pixel along each axis (partial-volume edges), 1 to 8; shadows
+            smaller than 3.7 px in radius get more (`ceil(18.5 / radius_px)`, at most 12),
+            which keeps the centroid of a noise-free bead within 0.006 px of its projected
+            centre for radii of 1.5-6 px (with the default PSF; without a PSF the pixels'
+            own sampling biases spots under 2 px radius by up to 0.016 px).
         bead_mu_per_mm: default bead attenuation, per mm (tantalum ≈ 5.7 at ~60 keV).
         background: `"anatomy"` (static texture + moving bone capsules), `"texture"`
             (static texture only) or `"flat"` (no background attenuation).
@@ -548,6 +561,7 @@ class Renderer:
         self._log_gain = np.log(np.maximum(self._gain, np.float32(1e-6))).astype(np.float32)
         self._outside = np.flatnonzero(field.ravel() < 0.5)
         self._inside_u8 = (field > 0).astype(np.uint8)
+        self._inside_flat = field.ravel() >= 0.5
 
         bg_rng = np.random.default_rng(bg_seed)
         if params.background == "flat":
@@ -681,10 +695,12 @@ class Renderer:
         if idx.size == 0:
             return
         buckets = np.array([_bucket(int(h)) for h in half[idx]])
-        ss = p.supersample
-        sub = (np.arange(ss) + 0.5) / ss - 0.5
         for h in np.unique(buckets):
             sel = idx[buckets == h]
+            # Small shadows need finer rays for a sub-0.01 px centroid (see `supersample`).
+            r_min = float(np.min(r_px[sel]))
+            ss = max(p.supersample, min(12, int(math.ceil(_SS_RADIUS_PX / max(r_min, 1e-3)))))
+            sub = (np.arange(ss) + 0.5) / ss - 0.5
             trans = self._patch_transmission(centres[:, sel], centre_px[sel], int(h), sub, dist,
                                              self._radius[sel], self._mu[sel])
             att = -np.log(np.clip(trans, 1e-12, 1.0)).astype(np.float32)
@@ -721,10 +737,21 @@ class Renderer:
             dv = ((qv[None] - uv_s[..., 1:2]) * mm_v).astype(np.float32)
             rem = r2.astype(np.float32) - dv[..., :, None] ** 2 - du[..., None, :] ** 2
         else:
-            qu = centre_px[:, 0, None, None] + off[None, None, :]
-            qv = centre_px[:, 1, None, None] + off[None, :, None]
-            q = np.stack(np.broadcast_arrays(qu, qv), -1)
-            ideal = dist.undistort(q)  # (k, P·ss, P·ss, 2)
+            # The distortion is smooth: undistort a 1-pixel lattice around each bead and
+            # interpolate it bilinearly to the rays (error ~ |∂²D| / 8 ≈ 1e-3 px at most).
+            nodes = np.arange(-h - 1, h + 2, dtype=np.float64)
+            nu = centre_px[:, 0, None, None] + nodes[None, None, :]
+            nv = centre_px[:, 1, None, None] + nodes[None, :, None]
+            lattice = dist.undistort(np.stack(np.broadcast_arrays(nu, nv), -1))
+            i0 = np.floor(off).astype(np.int64)
+            frac = off - i0
+            i0 = i0 + h + 1
+            a = lattice[:, i0]  # rows (v) at i0: (k, P·ss, h-nodes, 2)
+            b = lattice[:, i0 + 1]
+            rows = a + frac[None, :, None, None] * (b - a)
+            c0 = rows[:, :, i0]
+            c1 = rows[:, :, i0 + 1]
+            ideal = c0 + frac[None, None, :, None] * (c1 - c0)  # (k, P·ss, P·ss, 2)
             du = (ideal[None, ..., 0] - uv_s[..., 0, None, None]) * mm_u[..., None]
             dv = (ideal[None, ..., 1] - uv_s[..., 1, None, None]) * mm_v[..., None]
             rem = (r2 - du ** 2 - dv ** 2).astype(np.float32)
@@ -732,16 +759,30 @@ class Renderer:
         np.sqrt(rem, out=rem)
         rem *= (-2.0 * mu)[None, :, None, None].astype(np.float32)
         np.exp(rem, out=rem)
-        tr = rem.mean(axis=0) if rem.shape[0] > 1 else rem[0]
-        tr = tr.reshape(-1, size, ss, size, ss).mean(axis=(2, 4), dtype=np.float64)
+        tr = rem.mean(axis=0) if rem.shape[0] > 1 else rem[0]  # (k, P·ss, P·ss)
         if p.psf_sigma_px > 0:
-            o = np.arange(size)
-            x = np.arange(-int(math.ceil(5 * p.psf_sigma_px)),
-                          int(math.ceil(5 * p.psf_sigma_px)) + 1)
-            norm = np.exp(-0.5 * (x / p.psf_sigma_px) ** 2).sum()
-            kern = np.exp(-0.5 * ((o[:, None] - o[None, :]) / p.psf_sigma_px) ** 2) / norm
-            tr = 1.0 - kern @ (1.0 - tr) @ kern.T
-        return tr
+            # The PSF acts on the continuous image, before the pixels integrate it: blur the
+            # supersampled absorption, then average over each pixel. (Blurring the pixel
+            # image instead would keep the pixel-sampling bias of small spots, below.)
+            kern = self._psf_matrix(off.size, ss)
+            k, n = tr.shape[0], off.size
+            a = (1.0 - tr).astype(np.float64)
+            # both separable passes as single 2-D BLAS products over all beads
+            a = (a.reshape(k * n, n) @ kern.T).reshape(k, n, n)
+            a = (a.transpose(0, 2, 1).reshape(k * n, n) @ kern.T).reshape(k, n, n)
+            tr = 1.0 - a.transpose(0, 2, 1)
+        return tr.reshape(-1, size, ss, size, ss).mean(axis=(2, 4), dtype=np.float64)
+
+    def _psf_matrix(self, n: int, ss: int) -> np.ndarray:
+        key = (n, ss)
+        cache = self.__dict__.setdefault("_psf_cache", {})
+        if key not in cache:
+            sigma = self.params.psf_sigma_px * ss  # in subsamples
+            x = np.arange(-int(math.ceil(5 * sigma)), int(math.ceil(5 * sigma)) + 1)
+            norm = np.exp(-0.5 * (x / sigma) ** 2).sum()
+            o = np.arange(n)
+            cache[key] = np.exp(-0.5 * ((o[:, None] - o[None, :]) / sigma) ** 2) / norm
+        return cache[key]
 
     def expected(self, k: int) -> np.ndarray:
         """Noise-free expected photon counts `(rows, cols)` float32 of frame `k`."""
@@ -777,10 +818,18 @@ class Renderer:
         else:
             cv2.setRNGSeed(int(self._noise_seeds[k]))
             cv2.randn(self._z, 0.0, 1.0)
+            low = np.flatnonzero(lam.ravel() < _GAUSS_MIN_PHOTONS)
+            low = low[self._inside_flat[low]]  # outside the field is overwritten anyway
+            low_lam = lam.ravel()[low]
             sd = lam + np.float32(p.electronic_noise ** 2)
             cv2.sqrt(sd, sd)
             counts = lam
             counts += sd * self._z
+            if low.size:
+                # Exact Poisson where the Gaussian approximation is poor (few photons).
+                rng = np.random.default_rng(int(self._noise_seeds[k]))
+                z = self._z.ravel()[low]
+                counts.ravel()[low] = rng.poisson(low_lam) + np.float32(p.electronic_noise) * z
         full = np.float32(p.full_scale)
         if p.response == "linear":
             val = counts * np.float32(p.digital_per_photon)
