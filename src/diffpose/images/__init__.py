@@ -1,0 +1,11 @@
+"""Images: bead identification and measurement (thesis §2.2.2) and the tracking loop (Fig. 2-3)."""
+
+from ._detect import DetectionParams as DetectionParams
+from ._detect import Detections as Detections
+from ._detect import detect_blobs as detect_blobs
+from ._detect import detect_markers as detect_markers
+from ._detect import log_kernel as log_kernel
+from ._track import Track as Track
+from ._track import TrackingParams as TrackingParams
+from ._track import TrackStatus as TrackStatus
+from ._track import track as track

@@ -1,0 +1,632 @@
+"""Bead identification and measurement in radiographs (thesis §2.2.2, Figure 2-4).
+
+Host-side NumPy/OpenCV code (not jit): detection is a data-dependent search whose cost is a few
+OpenCV calls per search window.
+
+For each marker, a square `s × s` search window centred on its predicted position is convolved
+with an inverted Laplacian-of-Gaussian kernel (eqs. 5–6), binarised at
+`gl_min + γ (gl_max − gl_min)` (eq. 7), split into 4-connected components, and every component
+is measured (area, extent, mean intensity, intensity-weighted centroid on the original image,
+eqs. 8–9). Components that fail the area and shape criteria are discarded and the rest ranked
+by eq. 10. A blob claimed by two overlapping windows goes to the marker that ranks it higher;
+the other marker takes its next candidate.
+
+Conventions: pixels `(u, v)` = (column, row), the centre of the top-left pixel is `(0, 0)`;
+"bright" beads are brighter than their surroundings (flat-panel images displayed with
+attenuation bright), "dark" beads darker (raw image-intensifier frames, MONOCHROME2 with
+transmitted intensity).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+
+import cv2
+import numpy as np
+
+__all__ = ["DetectionParams", "Detections", "detect_markers", "detect_blobs", "log_kernel"]
+
+_REASONS = ("found", "outside image", "no candidate", "rejected by area/shape",
+            "taken by another marker", "invalid prediction")
+
+
+@dataclasses.dataclass(frozen=True)
+class DetectionParams:
+    """Parameters of the marker identification and measurement module (thesis Table 2-1).
+
+    Attributes:
+        window_px: side `s` of the square search window, pixels; `None` → `2·ceil(4·r) + 1`
+            with `r` the projected bead radius (at least 15).
+        log_sigma_px: σ of the inverted LoG kernel (eqs. 5–6), pixels (Table 2-1: 2.2).
+        kernel_scale: the kernel side is `2·ceil(kernel_scale · max(r, σ)) + 1` pixels:
+            proportional to the magnified bead radius as in the thesis (never smaller than the
+            kernel's own σ would allow).
+        gamma: threshold scale γ of eq. 7 (Table 2-1: 0.5).
+        w_dist, w_intensity, w_area: ranking weights of eq. 10 (Table 2-1: 0.6, 0.2, 0.2).
+        polarity: "bright" or "dark" beads.
+        min_area_ratio, max_area_ratio: the area criterion. A component's area must lie in
+            `[min_area_ratio · A, max_area_ratio · A]` with `A = π (r + σ/2)²`, the area of the
+            LoG-thresholded blob of a bead of radius `r` (a 4-px bead's blob is wider than the
+            bead because the kernel smooths it).
+        shape_margin_px: the shape criterion. Every outermost pixel of a component must lie
+            within `r + σ/2 + shape_margin_px` of its centroid (the thesis' "no farther than
+            the magnified radius", widened by the kernel's blur).
+        centroid: "refined" (default) — the intensity-weighted centroid of eqs. 8–9 computed
+            over a disc of radius `r + 1` around the component, with the local background
+            (median of a ring around the bead) subtracted, iterated `refine_steps` times; or
+            "component" — eqs. 8–9 over the component's pixels with the intensities of the
+            original image (after subtracting the component's minimum so the weights are
+            non-negative for either polarity).
+        refine_steps: iterations of the "refined" centroid.
+        min_snr: a significance criterion the thesis does not have: a component's peak LoG
+            response must exceed the window's median response by `min_snr` robust SDs
+            (1.4826 · MAD), so that a window with no bead (occluded, out of the field) returns
+            nothing instead of a noise blob. 0 turns it off.
+    """
+
+    window_px: int | None = None
+    log_sigma_px: float = 2.2
+    kernel_scale: float = 2.0
+    gamma: float = 0.5
+    w_dist: float = 0.6
+    w_intensity: float = 0.2
+    w_area: float = 0.2
+    polarity: str = "bright"
+    min_area_ratio: float = 0.15
+    max_area_ratio: float = 3.0
+    shape_margin_px: float = 1.5
+    centroid: str = "refined"
+    refine_steps: int = 2
+    min_snr: float = 5.0
+
+    def __post_init__(self):
+        if self.polarity not in ("bright", "dark"):
+            raise ValueError(f"DetectionParams: polarity must be 'bright' or 'dark'; got "
+                             f"{self.polarity!r}.")
+        if self.centroid not in ("refined", "component"):
+            raise ValueError(f"DetectionParams: centroid must be 'refined' or 'component'; got "
+                             f"{self.centroid!r}.")
+        if self.window_px is not None and (int(self.window_px) != self.window_px
+                                           or self.window_px < 5):
+            raise ValueError(f"DetectionParams: window_px must be an integer ≥ 5; got "
+                             f"{self.window_px!r}.")
+        for name in ("log_sigma_px", "kernel_scale", "max_area_ratio"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"DetectionParams: {name} must be positive; got {v!r}.")
+        if not 0.0 < self.gamma < 1.0:
+            raise ValueError(f"DetectionParams: gamma must lie in (0, 1); got {self.gamma!r}.")
+        ws = (self.w_dist, self.w_intensity, self.w_area)
+        if min(ws) < 0 or not math.isclose(sum(ws), 1.0, rel_tol=1e-9, abs_tol=1e-9):
+            raise ValueError(f"DetectionParams: the ranking weights must be non-negative and "
+                             f"sum to 1; got {ws}.")
+        if not 0 <= self.min_area_ratio < self.max_area_ratio:
+            raise ValueError("DetectionParams: need 0 ≤ min_area_ratio < max_area_ratio.")
+        if not (np.isfinite(self.min_snr) and self.min_snr >= 0):
+            raise ValueError("DetectionParams: min_snr must be ≥ 0.")
+        if not self.shape_margin_px >= 0:
+            raise ValueError("DetectionParams: shape_margin_px must be ≥ 0.")
+        if int(self.refine_steps) != self.refine_steps or self.refine_steps < 0:
+            raise ValueError("DetectionParams: refine_steps must be a non-negative integer.")
+
+    def window_for(self, radius_px: float) -> int:
+        if self.window_px is not None:
+            return int(self.window_px) | 1
+        return max(15, 2 * math.ceil(4.0 * radius_px) + 1)
+
+    def kernel_size_for(self, radius_px: float) -> int:
+        return 2 * math.ceil(self.kernel_scale * max(radius_px, self.log_sigma_px)) + 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Detections:
+    """Result of `detect_markers` for one image, in the order of the predicted markers.
+
+    Attributes:
+        centroids_px: `(n, 2)` measured `(u, v)`; NaN where the marker was not found.
+        found: `(n,)` bool.
+        area_px: `(n,)` area of the chosen component (pixels); NaN where not found.
+        mean_intensity: `(n,)` mean original-image intensity over the component.
+        score: `(n,)` the eq. 10 total rank of the chosen component (0–1).
+        num_candidates: `(n,)` components that passed the area and shape criteria.
+        reason: `(n,)` int code: 0 found, 1 window outside the image, 2 no component,
+            3 all components rejected by the area/shape criteria, 4 its only blobs were taken
+            by a marker that ranked them higher, 5 the prediction was not finite.
+    """
+
+    centroids_px: np.ndarray
+    found: np.ndarray
+    area_px: np.ndarray
+    mean_intensity: np.ndarray
+    score: np.ndarray
+    num_candidates: np.ndarray
+    reason: np.ndarray
+
+    @property
+    def num_found(self) -> int:
+        return int(np.count_nonzero(self.found))
+
+    def messages(self) -> list[str]:
+        return [_REASONS[int(r)] for r in self.reason]
+
+
+_KERNELS: dict = {}
+
+
+def log_kernel(size: int, sigma: float, *, inverted: bool = True) -> np.ndarray:
+    """The `size × size` Laplacian of Gaussian of Matlab's `fspecial('log', size, sigma)`.
+
+    Eqs. 5–6: `h_g = exp(−(i² + j²)/(2σ²))`, normalised to unit sum, times
+    `(i² + j² − 2σ²)/σ⁴`, and shifted to zero sum (as Matlab does; the thesis' constant
+    `2πσ⁶` only scales the response, which eq. 7's relative threshold ignores). Inverted
+    (negated) by default, so that a bright blob gives a positive peak.
+    """
+    key = (int(size), float(sigma), bool(inverted))
+    k = _KERNELS.get(key)
+    if k is not None:
+        return k
+    if size < 3 or size % 2 == 0:
+        raise ValueError(f"log_kernel: size must be odd and ≥ 3; got {size}.")
+    half = size // 2
+    j, i = np.meshgrid(np.arange(-half, half + 1), np.arange(-half, half + 1))
+    r2 = (i * i + j * j).astype(np.float64)
+    hg = np.exp(-r2 / (2.0 * sigma * sigma))
+    hg[hg < np.finfo(float).eps * hg.max()] = 0.0
+    hg /= hg.sum()
+    h = hg * (r2 - 2.0 * sigma * sigma) / sigma**4
+    h -= h.mean()
+    if inverted:
+        h = -h
+    k = h.astype(np.float32)
+    _KERNELS[key] = k
+    return k
+
+
+def _as_image(image) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[-1] in (3, 4):
+        raise ValueError(f"detect_markers: expected a greyscale image (H, W); got shape "
+                         f"{img.shape} (colour: convert to grey first).")
+    if img.ndim != 2:
+        raise ValueError(f"detect_markers: expected a 2D image (H, W); got shape {img.shape}.")
+    if img.shape[0] < 3 or img.shape[1] < 3:
+        raise ValueError(f"detect_markers: image too small: {img.shape}.")
+    if img.dtype == bool or not (np.issubdtype(img.dtype, np.integer)
+                                 or np.issubdtype(img.dtype, np.floating)):
+        raise ValueError(f"detect_markers: image dtype must be integer or float; got "
+                         f"{img.dtype}.")
+    return img
+
+
+def _radii(radius_px, n: int) -> np.ndarray:
+    r = np.asarray(radius_px, dtype=np.float64)
+    if r.ndim == 0:
+        r = np.full(n, float(r))
+    if r.shape != (n,):
+        raise ValueError(f"detect_markers: radius_px must be a scalar or have shape ({n},); "
+                         f"got {r.shape}.")
+    if not np.all(np.isfinite(r) & (r > 0)):
+        raise ValueError("detect_markers: radius_px must be positive and finite.")
+    return r
+
+
+def _gather(img, r0, c0, size: int) -> np.ndarray:
+    """`(k, size, size)` patches with top-left corners `(r0, c0)`; indices outside the image
+    are clipped (the border pixel is repeated). Interior patches are plain slices."""
+    rows, cols = img.shape
+    k = r0.shape[0]
+    out = np.empty((k, size, size), img.dtype)
+    interior = (r0 >= 0) & (c0 >= 0) & (r0 + size <= rows) & (c0 + size <= cols)
+    for q in range(k):
+        if interior[q]:
+            out[q] = img[r0[q]:r0[q] + size, c0[q]:c0[q] + size]
+        else:
+            rr = np.clip(np.arange(r0[q], r0[q] + size), 0, rows - 1)
+            cc = np.clip(np.arange(c0[q], c0[q] + size), 0, cols - 1)
+            out[q] = img[rr[:, None], cc[None, :]]
+    return out
+
+
+def _refine_centroids(img, sign: float, uv: np.ndarray, radius: np.ndarray, steps: int):
+    """Background-subtracted intensity-weighted centroids (eqs. 8–9), all beads at once.
+
+    For each `(u, v)` the weights are the intensities (times `sign`: −1 for dark beads) minus a
+    plane fitted to the ring `r + 2 … r + 4` around the bead (the anatomy's local level and
+    slope), clipped at zero, over the disc of radius `r + 1`. Iterated `steps` times; a bead
+    whose update is not finite or moves by more than `r + 1` keeps its previous value.
+    """
+    k = uv.shape[0]
+    if k == 0 or steps == 0:
+        return uv
+    rows, cols = img.shape
+    h = int(math.ceil(float(radius.max()) + 4.0))
+    off = np.arange(-h, h + 1)
+    rin2 = ((radius + 1.0) ** 2)[:, None]
+    ring_lo = ((radius + 2.0) ** 2)[:, None]
+    ring_hi = ((radius + 4.0) ** 2)[:, None]
+    uv = uv.copy()
+    for _ in range(steps):
+        cu = np.rint(uv[:, 0]).astype(np.int64)
+        cv = np.rint(uv[:, 1]).astype(np.int64)
+        jj = cu[:, None] + off[None, :]  # (k, P) columns
+        ii = cv[:, None] + off[None, :]  # (k, P) rows
+        inside = ((jj >= 0) & (jj < cols))[:, None, :] & ((ii >= 0) & (ii < rows))[:, :, None]
+        patch = _gather(img, cv - h, cu - h, off.size).astype(np.float64).reshape(k, -1)
+        if sign < 0:
+            np.negative(patch, out=patch)
+        du = np.broadcast_to((jj - uv[:, 0:1])[:, None, :], (k, off.size, off.size)).reshape(k, -1)
+        dv = np.broadcast_to((ii - uv[:, 1:2])[:, :, None], (k, off.size, off.size)).reshape(k, -1)
+        inside = inside.reshape(k, -1)
+        d2 = du * du + dv * dv
+        ring = ((d2 >= ring_lo) & (d2 <= ring_hi) & inside).astype(np.float64)
+        disc = (d2 <= rin2) & inside
+        # plane fit over the ring: normal equations of [1, du, dv], solved by Cramer's rule
+        rdu, rdv = ring * du, ring * dv
+        s0, s1, s2 = ring.sum(1), rdu.sum(1), rdv.sum(1)
+        s11, s12, s22 = (rdu * du).sum(1), (rdu * dv).sum(1), (rdv * dv).sum(1)
+        b0, b1, b2 = (ring * patch).sum(1), (rdu * patch).sum(1), (rdv * patch).sum(1)
+        c00 = s11 * s22 - s12 * s12
+        c01 = s12 * s2 - s1 * s22
+        c02 = s1 * s12 - s11 * s2
+        det = s0 * c00 + s1 * c01 + s2 * c02
+        ok = np.abs(det) > 1e-9 * np.maximum(s0, 1.0) ** 3
+        with np.errstate(invalid="ignore", divide="ignore"):
+            inv = np.where(ok, 1.0 / det, 0.0)
+            a0 = (c00 * b0 + c01 * b1 + c02 * b2) * inv
+            a1 = (c01 * b0 + (s0 * s22 - s2 * s2) * b1 + (s1 * s2 - s0 * s12) * b2) * inv
+            a2 = (c02 * b0 + (s1 * s2 - s0 * s12) * b1 + (s0 * s11 - s1 * s1) * b2) * inv
+        bg = a0[:, None] + a1[:, None] * du + a2[:, None] * dv
+        w = np.where(disc, np.maximum(patch - bg, 0.0), 0.0)
+        sw = w.sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            nu = uv[:, 0] + (w * du).sum(axis=1) / sw
+            nv = uv[:, 1] + (w * dv).sum(axis=1) / sw
+        move = np.hypot(nu - uv[:, 0], nv - uv[:, 1])
+        good = ok & (sw > 0) & np.isfinite(move) & (move <= radius + 1.0)
+        uv[good, 0], uv[good, 1] = nu[good], nv[good]
+    return uv
+
+
+def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ksize: int):
+    """Candidates of `k` windows of side `s` that share one kernel size, in one pass.
+
+    The windows (with a kernel-sized margin of real image context; indices clipped at the image
+    border, i.e. replicated) are laid side by side in one mosaic, so the LoG filter and the
+    connected-component labelling are one OpenCV call each for all windows. Pixels of a
+    window that fall outside the image never become foreground.
+
+    Returns `(owner, u, v, area, mean, reason)`: per candidate the window index, component
+    centroid (eqs. 8–9), area and mean intensity (original polarity); per window a reason
+    code (0 some candidate, 1 outside, 2 no component, 3 all rejected).
+    """
+    rows, cols = img.shape
+    k = centres.shape[0]
+    m = ksize // 2
+    half = s // 2
+    big = s + 2 * m
+    c0 = np.rint(centres[:, 0]).astype(np.int64) - half
+    r0 = np.rint(centres[:, 1]).astype(np.int64) - half
+    off = np.arange(-m, s + m)
+    cc = c0[:, None] + off[None, :]
+    rr = r0[:, None] + off[None, :]
+    patches = _gather(img, r0 - m, c0 - m, big).astype(np.float32)
+    if sign < 0:
+        np.negative(patches, out=patches)
+    mosaic = np.ascontiguousarray(patches.transpose(1, 0, 2).reshape(big, k * big))
+    resp = cv2.filter2D(mosaic, cv2.CV_32F, log_kernel(ksize, params.log_sigma_px),
+                        borderType=cv2.BORDER_REPLICATE)
+    resp = resp.reshape(big, k, big).transpose(1, 0, 2)[:, m:m + s, m:m + s]
+    win = patches[:, m:m + s, m:m + s]
+    inside = (((rr[:, m:m + s] >= 0) & (rr[:, m:m + s] < rows))[:, :, None]
+              & ((cc[:, m:m + s] >= 0) & (cc[:, m:m + s] < cols))[:, None, :])
+    reason = np.zeros(k, np.int32)
+    reason[~inside.reshape(k, -1).any(axis=1)] = 1
+    masked = np.where(inside, resp, -np.inf).reshape(k, -1)
+    peak = masked.argmax(axis=1)
+    gl_max = masked[np.arange(k), peak]
+    pi, pj = np.divmod(peak, s)
+    # eq. 7: gl_min within about the magnified cross-section centred on gl_max
+    a = np.maximum(np.ceil(radii).astype(np.int64), 1)
+    amax = int(a.max())
+    o = np.arange(-amax, amax + 1)
+    ii = pi[:, None] + o[None, :]
+    jj = pj[:, None] + o[None, :]
+    near = ((np.abs(o)[None, :] <= a[:, None]) & (ii >= 0) & (ii < s))[:, :, None] & (
+        (np.abs(o)[None, :] <= a[:, None]) & (jj >= 0) & (jj < s))[:, None, :]
+    loc = resp[np.arange(k)[:, None, None], np.clip(ii, 0, s - 1)[:, :, None],
+               np.clip(jj, 0, s - 1)[:, None, :]]
+    loc_in = inside[np.arange(k)[:, None, None], np.clip(ii, 0, s - 1)[:, :, None],
+                    np.clip(jj, 0, s - 1)[:, None, :]]
+    gl_min = np.where(near & loc_in, loc, np.inf).reshape(k, -1).min(axis=1)
+    valid = np.isfinite(gl_max) & np.isfinite(gl_min) & (gl_max > gl_min)
+    thres = np.where(valid, gl_min + params.gamma * (np.where(valid, gl_max, 0.0)
+                                                     - np.where(valid, gl_min, 0.0)), np.inf)
+    binary = inside & (resp > thres[:, None, None])
+    # one zero column after each window keeps components from joining across windows
+    lay = np.zeros((s, k, s + 1), np.uint8)
+    lay[:, :, :s] = binary.transpose(1, 0, 2)
+    num, labels, stats, _ = cv2.connectedComponentsWithStats(lay.reshape(s, -1),
+                                                            connectivity=4, ltype=cv2.CV_32S)
+    empty = (np.empty(0, np.int64),) + (np.empty(0),) * 4
+    if num <= 1:
+        reason[reason == 0] = 2
+        return empty + (reason,)
+    flat = labels.ravel()
+    vals = np.zeros((s, k, s + 1), np.float32)
+    vals[:, :, :s] = win.transpose(1, 0, 2)
+    vals = vals.ravel()
+    # significance: a component's peak LoG response must stand `min_snr` robust SDs above the
+    # window's typical response (pure noise or smooth anatomy otherwise yields "beads")
+    rv = np.full((s, k, s + 1), -np.inf, np.float32)
+    rv[:, :, :s] = resp.transpose(1, 0, 2)
+    peak_resp = np.full(num, -np.inf, np.float32)
+    np.maximum.at(peak_resp, flat, rv.ravel())
+    rflat = np.where(inside, resp, np.nan).reshape(k, -1)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = np.nanmedian(rflat, axis=1)
+        mad = 1.4826 * np.nanmedian(np.abs(rflat - med[:, None]), axis=1)
+    floor = med + params.min_snr * np.maximum(mad, 1e-12)
+    mins = np.full(num, np.inf, np.float32)
+    np.minimum.at(mins, flat, vals)
+    wts = (vals - mins[flat]).astype(np.float64)
+    # image coordinates of every mosaic pixel
+    col_in = np.tile(np.arange(s + 1), k)
+    owner_col = np.repeat(np.arange(k), s + 1)
+    gu = np.broadcast_to((c0[owner_col] + col_in).astype(np.float64), (s, k * (s + 1))).ravel()
+    gv = np.broadcast_to((r0[:, None] + np.arange(s)[None, :]).T[:, owner_col].astype(
+        np.float64), (s, k * (s + 1))).ravel()
+    sw = np.bincount(flat, wts, num)[1:]
+    su = np.bincount(flat, wts * gu, num)[1:]
+    sv = np.bincount(flat, wts * gv, num)[1:]
+    smean = np.bincount(flat, vals, num)[1:]
+    x, y, w, h, area = (stats[1:, q].astype(np.float64) for q in range(5))
+    owner = (stats[1:, 0] // (s + 1)).astype(np.int64)
+    left = c0[owner] + (x - owner * (s + 1))
+    top = r0[owner] + y
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = np.where(sw > 0, su / sw, left + 0.5 * (w - 1))
+        v = np.where(sw > 0, sv / sw, top + 0.5 * (h - 1))
+    blob_r = radii[owner] + 0.5 * params.log_sigma_px
+    a_ref = np.pi * blob_r * blob_r
+    ext = np.maximum.reduce([u - left, left + w - 1 - u, v - top, top + h - 1 - v])
+    keep = ((area >= params.min_area_ratio * a_ref) & (area <= params.max_area_ratio * a_ref)
+            & (ext <= blob_r + params.shape_margin_px) & (peak_resp[1:] > floor[owner]))
+    has_comp = np.zeros(k, bool)
+    has_comp[owner] = True
+    has_keep = np.zeros(k, bool)
+    has_keep[owner[keep]] = True
+    reason[(reason == 0) & ~has_comp] = 2
+    reason[(reason == 0) & has_comp & ~has_keep] = 3
+    return (owner[keep], u[keep], v[keep], area[keep], sign * smean[keep] / area[keep], reason)
+
+
+def _candidates(img, sign, centres, radii, params: DetectionParams, window_px=None):
+    """Candidates of all windows (grouped by window and kernel size)."""
+    k = centres.shape[0]
+    # beads of similar size (within 30%) share one window and kernel size (those of the
+    # largest): one mosaic, one filter and one labelling call per group
+    order = np.argsort(radii, kind="stable")
+    groups, start = [], 0
+    for q in range(1, k + 1):
+        if q == k or radii[order[q]] > 1.3 * radii[order[start]]:
+            groups.append(order[start:q])
+            start = q
+    reason = np.zeros(k, np.int32)
+    parts = []
+    for sel in groups:
+        r_max = float(radii[sel].max())
+        s = params.window_for(r_max) if window_px is None else int(window_px) | 1
+        *cand, why = _window_group(img, sign, centres[sel], radii[sel], params, s,
+                                   params.kernel_size_for(r_max))
+        reason[sel] = why
+        cand[0] = sel[cand[0]]
+        parts.append(cand)
+    owner, u, v, area, mean = (np.concatenate([p[q] for p in parts]) for q in range(5))
+    return owner, np.stack([u, v], axis=1), area, mean, reason
+
+
+def _ordinal(values: np.ndarray) -> np.ndarray:
+    """Rank score in [0, 1]: 1 for the smallest value, 0 for the largest; tied values share
+    their average rank."""
+    k = values.shape[0]
+    if k == 1:
+        return np.ones(1)
+    uniq, inv = np.unique(values, return_inverse=True)
+    counts = np.bincount(inv)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    avg = first + (counts - 1) / 2.0
+    return 1.0 - avg[inv] / (k - 1.0)
+
+
+def _scores(dist, area, mean, prev_area, prev_mean, expected_area, params):
+    """Eq. 10 for one window's candidates: weighted ordinal ranks of the distance to the
+    prediction and of the similarity of area and mean intensity to the previous frame's."""
+    w_d, w_i, w_a = params.w_dist, params.w_intensity, params.w_area
+    ref_area = prev_area if np.isfinite(prev_area) else expected_area
+    total = w_d * _ordinal(dist) + w_a * _ordinal(np.abs(area - ref_area))
+    if np.isfinite(prev_mean):
+        total = total + w_i * _ordinal(np.abs(mean - prev_mean))
+    else:  # no previous intensity: renormalise the remaining weights
+        total = total / max(w_d + w_a, 1e-12)
+    return total
+
+
+def detect_markers(image, predicted_px, radius_px, *, params: DetectionParams | None = None,
+                   previous_area_px=None, previous_intensity=None,
+                   window_px: int | None = None) -> Detections:
+    """Identify and measure each marker near its predicted position (thesis §2.2.2).
+
+    Arguments:
+        image: `(H, W)` greyscale radiograph, integer or float.
+        predicted_px: `(n, 2)` predicted `(u, v)` of each marker (pixels, top-left pixel
+            centre at `(0, 0)`); a non-finite row means "no prediction" (not found, reason 5).
+        radius_px: projected (magnified) bead radius in pixels, scalar or `(n,)`:
+            `radius_mm · SID / source-to-bead distance / pixel spacing`.
+        params: `DetectionParams` (thesis Table 2-1 defaults).
+        previous_area_px, previous_intensity: `(n,)` area and mean intensity of each marker's
+            blob in the previous frame (eq. 10's similarity ranks); NaN or None: not known
+            (the area rank then compares with the expected blob area, the intensity rank is
+            dropped).
+        window_px: override of `params.window_px` for this call (e.g. a widened search).
+
+    Returns:
+        `Detections` in the order of `predicted_px`. No blob is assigned to two markers.
+    """
+    params = DetectionParams() if params is None else params
+    img = _as_image(image)
+    pred = np.asarray(predicted_px, dtype=np.float64)
+    if pred.ndim != 2 or pred.shape[-1] != 2:
+        raise ValueError(f"detect_markers: predicted_px must have shape (n, 2); got "
+                         f"{pred.shape}.")
+    n = pred.shape[0]
+    radii = _radii(radius_px, n)
+    prev_a = np.full(n, np.nan) if previous_area_px is None else np.asarray(
+        previous_area_px, np.float64).reshape(n)
+    prev_i = np.full(n, np.nan) if previous_intensity is None else np.asarray(
+        previous_intensity, np.float64).reshape(n)
+    sign = -1.0 if params.polarity == "dark" else 1.0
+
+    finite = np.all(np.isfinite(pred), axis=1)
+    reason = np.full(n, 5, np.int32)
+    ncand = np.zeros(n, np.int32)
+    cent = np.full((n, 2), np.nan)
+    area = np.full(n, np.nan)
+    mean = np.full(n, np.nan)
+    score = np.full(n, np.nan)
+    done = np.zeros(n, bool)
+    idx = np.nonzero(finite)[0]
+    if idx.size:
+        owner_a, uv, c_area, c_mean, why = _candidates(img, sign, pred[idx], radii[idx], params,
+                                                      window_px)
+        reason[idx] = why
+        owner_a = idx[owner_a]
+        np.add.at(ncand, owner_a, 1)
+    else:
+        owner_a = np.empty(0, np.int64)
+    if owner_a.size:
+        if params.centroid == "refined":
+            uv = _refine_centroids(img, sign, uv, radii[owner_a], params.refine_steps)
+
+        dist = np.hypot(uv[:, 0] - pred[owner_a, 0], uv[:, 1] - pred[owner_a, 1])
+        sc = np.ones(owner_a.size)  # a window's only candidate ranks first on every count
+        for m in np.nonzero(ncand > 1)[0]:
+            sel = owner_a == m
+            blob_r = radii[m] + 0.5 * params.log_sigma_px
+            sc[sel] = _scores(dist[sel], c_area[sel], c_mean[sel], prev_a[m], prev_i[m],
+                              math.pi * blob_r * blob_r, params)
+        # Greedy assignment by score: a blob seen by two overlapping windows goes to the
+        # marker that ranks it higher (ties: the nearer prediction); the other marker takes
+        # its next candidate.
+        taken: list[tuple[float, float, float]] = []
+        for k in np.lexsort((dist, -sc)):
+            m = owner_a[k]
+            if done[m]:
+                continue
+            u, v = uv[k]
+            if any((u - tu) ** 2 + (v - tv) ** 2 < tr * tr for tu, tv, tr in taken):
+                continue
+            done[m] = True
+            cent[m] = (u, v)
+            area[m], mean[m], score[m] = c_area[k], c_mean[k], sc[k]
+            taken.append((u, v, max(radii[m], 1.0)))
+    reason[(~done) & (reason == 0)] = 4
+    return Detections(centroids_px=cent, found=done, area_px=area, mean_intensity=mean,
+                      score=score, num_candidates=ncand, reason=reason)
+
+
+def detect_blobs(image, radius_px: float, *, params: DetectionParams | None = None,
+                 min_contrast: float = 6.0, max_blobs: int = 200, mask=None) -> np.ndarray:
+    """Full-frame mode: every bead-like blob in the image, for initialisation and recovery.
+
+    The whole image is filtered with the same inverted LoG; local maxima of the response that
+    stand `min_contrast` robust standard deviations (1.4826 · MAD of the response) above its
+    median are measured with the windowed module (area, shape, centroid) around themselves.
+
+    Arguments:
+        image: `(H, W)` greyscale radiograph.
+        radius_px: projected bead radius, pixels (one value for all beads).
+        params: `DetectionParams` (polarity, kernel, criteria).
+        min_contrast: detection threshold in robust SDs of the LoG response.
+        max_blobs: keep at most this many, strongest first.
+        mask: optional `(H, W)` bool, True where to search (e.g. inside the circular field).
+
+    Returns:
+        `(k, 2)` blob centroids `(u, v)`, strongest response first.
+    """
+    params = DetectionParams() if params is None else params
+    img = _as_image(image)
+    radius = float(_radii(radius_px, 1)[0])
+    sign = -1.0 if params.polarity == "dark" else 1.0
+    img_p = img.astype(np.float32)
+    if sign < 0:
+        np.negative(img_p, out=img_p)
+    ksize = params.kernel_size_for(radius)
+    resp = cv2.filter2D(img_p, cv2.CV_32F, log_kernel(ksize, params.log_sigma_px),
+                        borderType=cv2.BORDER_REPLICATE)
+    if mask is not None:
+        mask = np.asarray(mask, bool)
+        if mask.shape != img.shape:
+            raise ValueError(f"detect_blobs: mask shape {mask.shape} differs from the image's "
+                             f"{img.shape}.")
+        # keep the field edge (a step in intensity) from looking like a blob
+        inner = cv2.erode(mask.astype(np.uint8), np.ones((ksize, ksize), np.uint8)) > 0
+    else:
+        inner = None
+    sample = resp[::4, ::4] if inner is None else resp[inner][::16]
+    if sample.size == 0:
+        return np.zeros((0, 2))
+    med = float(np.median(sample))
+    mad = 1.4826 * float(np.median(np.abs(sample - med)))
+    if not mad > 0:
+        mad = float(np.std(sample)) or 1.0
+    size = 2 * int(math.ceil(max(radius, 1.0))) + 1
+    dil = cv2.dilate(resp, np.ones((size, size), np.uint8))
+    peaks = (resp >= dil) & (resp > med + min_contrast * mad)
+    if inner is not None:
+        peaks &= inner
+    vv, uu = np.nonzero(peaks)
+    if uu.size == 0:
+        return np.zeros((0, 2))
+    # strongest first; drop peaks within 2 radii of a stronger one, then measure all at once
+    order = np.argsort(-resp[vv, uu], kind="stable")
+    pts = np.stack([uu[order], vv[order]], axis=1).astype(np.float64)
+    keep: list[int] = []
+    cell = max(2.0 * radius, 1.0)
+    grid: dict = {}
+    for q, (u0, v0) in enumerate(pts):
+        gx, gy = int(u0 // cell), int(v0 // cell)
+        near = [grid.get((gx + dx, gy + dy), ()) for dx in (-1, 0, 1) for dy in (-1, 0, 1)]
+        if any((u0 - pts[j, 0]) ** 2 + (v0 - pts[j, 1]) ** 2 < cell * cell
+               for lst in near for j in lst):
+            continue
+        grid.setdefault((gx, gy), []).append(q)
+        keep.append(q)
+        if len(keep) >= 4 * max_blobs:
+            break
+    pts = pts[keep]
+    win = max(2 * int(math.ceil(2.5 * radius + params.log_sigma_px)) + 1, 9)
+    owner, uv, _, _, _ = _candidates(img, sign, pts, np.full(len(pts), radius), params,
+                                     window_px=win)
+    if owner.size == 0:
+        return np.zeros((0, 2))
+    # per peak, its candidate nearest the peak; then drop duplicates (strongest peak first)
+    d = np.hypot(uv[:, 0] - pts[owner, 0], uv[:, 1] - pts[owner, 1])
+    best = {}
+    for q in np.lexsort((d, owner)):
+        best.setdefault(int(owner[q]), q)
+    found: list[tuple[float, float]] = []
+    for peak in sorted(best):
+        u, v = uv[best[peak]]
+        if any((u - a) ** 2 + (v - b) ** 2 < radius * radius for a, b in found):
+            continue
+        found.append((float(u), float(v)))
+        if len(found) >= max_blobs:
+            break
+    uv = np.asarray(found, dtype=np.float64).reshape(-1, 2)
+    if params.centroid == "refined":
+        uv = _refine_centroids(img, sign, uv, np.full(len(uv), radius), params.refine_steps)
+
+    return uv

@@ -1,0 +1,732 @@
+"""The tracking loop of thesis Figure 2-3 for one or more bodies, without stopping for the user.
+
+Per frame and body: predict each marker's 3D position by linear extrapolation (eq. 4),
+project it to centre the search windows, identify and measure the beads (`detect_markers`),
+register the body warm-started from its last pose, and apply the three failure tests of
+§2.2.2 (≥ 4 beads, registration error, plausible motion). Where the thesis re-initialises by
+hand, this loop recovers by itself: it drops the worst bead when one bead spoils the fit,
+widens the search windows, and finally detects every bead-like blob in the frame and
+re-matches them to the body model (ICP-style: project, assign, re-solve). Frames that still
+fail are reported with their reason and the loop goes on.
+
+After the loop, every body's accepted centroids are solved together by `solve_sequence`
+(warm-started from the loop's poses), which gives the reported poses, covariances and the
+core's own per-frame statuses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import sys
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from ..estimate import initial_pose, solve_sequence
+from ..geometry import Pose, RigidBody, XrayGeometry
+from ._detect import DetectionParams, detect_blobs, detect_markers
+from ._step import FrameSolver
+
+__all__ = ["TrackStatus", "TrackingParams", "Track", "track"]
+
+
+class TrackStatus(enum.IntEnum):
+    """Per-frame, per-body outcome of the tracking loop (the core solver's own statuses are
+    in `Track.fits[name].status`)."""
+
+    TRACKED = 0
+    WIDENED = 1
+    REDETECTED = 2
+    TOO_FEW_MARKERS = 3
+    HIGH_RESIDUAL = 4
+    EXCESSIVE_MOTION = 5
+    BAD_FRAME = 6
+
+    @property
+    def message(self) -> str:
+        return _MESSAGES[self]
+
+    @property
+    def tracked(self) -> bool:
+        return self <= TrackStatus.REDETECTED
+
+
+_MESSAGES = {
+    TrackStatus.TRACKED: "tracked",
+    TrackStatus.WIDENED: "tracked after widening the search windows",
+    TrackStatus.REDETECTED: "tracked after full-frame detection and re-matching to the body "
+    "model",
+    TrackStatus.TOO_FEW_MARKERS: "lost: fewer than 4 beads identified (occluded, out of the "
+    "field of view or not detectable)",
+    TrackStatus.HIGH_RESIDUAL: "lost: the registration error stayed above max_rms_px",
+    TrackStatus.EXCESSIVE_MOTION: "lost: the pose moved more than is plausible since the last "
+    "tracked frame",
+    TrackStatus.BAD_FRAME: "bad frame: unreadable, wrong shape or dtype, or blank/saturated",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackingParams:
+    """Settings of the tracking loop.
+
+    Attributes:
+        detection: `DetectionParams` (window size, LoG σ, γ, ranking weights, polarity).
+        max_rms_px: failure test (ii), the largest acceptable RMS reprojection error, pixels.
+        max_speed_mm_s, max_angular_speed_deg_s: failure test (iii): the plausible speed of a
+            body (its marker centroid) and angular speed; with the frame times they bound the
+            motion between tracked frames.
+        motion_margin_mm, motion_margin_deg: added to the motion bound (covers the pose noise,
+            mostly out of plane).
+        max_step_mm: motion bound per frame when no frame times are known (None: test off).
+        widen_factor: search-window scale of the first recovery stage.
+        full_frame_recovery: run the second recovery stage (full-frame detection + re-match).
+        drop_outliers: up to this many worst beads may be dropped when the fit is poor.
+        max_extrapolation_frames: beyond this many frames since the last tracked one, the
+            prediction stops extrapolating the velocity (holds the last pose).
+        gn_steps: Gauss–Newton steps of the per-frame registration.
+        final_solve: run `solve_sequence` over the accepted centroids (covariances, statuses).
+    """
+
+    detection: DetectionParams = dataclasses.field(default_factory=DetectionParams)
+    max_rms_px: float = 1.0
+    max_speed_mm_s: float = 1500.0
+    max_angular_speed_deg_s: float = 720.0
+    motion_margin_mm: float = 5.0
+    motion_margin_deg: float = 5.0
+    max_step_mm: float | None = None
+    widen_factor: float = 2.5
+    full_frame_recovery: bool = True
+    drop_outliers: int = 2
+    max_extrapolation_frames: int = 5
+    gn_steps: int = 6
+    final_solve: bool = True
+
+    def __post_init__(self):
+        for name in ("max_rms_px", "max_speed_mm_s", "max_angular_speed_deg_s", "widen_factor"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"TrackingParams: {name} must be positive; got {v!r}.")
+        if self.widen_factor < 1:
+            raise ValueError("TrackingParams: widen_factor must be ≥ 1.")
+        if self.max_step_mm is not None and not self.max_step_mm > 0:
+            raise ValueError("TrackingParams: max_step_mm must be positive or None.")
+
+
+@dataclasses.dataclass
+class Track:
+    """Result of `track`: per body name, arrays over frames.
+
+    Attributes:
+        poses: `Pose` batched over frames (world-from-body); NaN where the body was not
+            tracked. From the final `solve_sequence` when `final_solve` is on.
+        fits: `PoseFit` of the final solve (covariances, core statuses), or None.
+        centroids_px: `(T, n, 2)` accepted bead centroids `(u, v)` (NaN: not used).
+        detected_px: `(T, n, 2)` what detection returned in the last attempt of each frame,
+            accepted or not (for quality control; never lost).
+        status: `(T,)` `TrackStatus` codes.
+        rms_px: `(T,)` RMS reprojection error of the loop's registration.
+        times_s: `(T,)` frame times, or None.
+        bodies: the bodies by name.
+    """
+
+    poses: dict
+    fits: dict
+    centroids_px: dict
+    detected_px: dict
+    status: dict
+    rms_px: dict
+    times_s: np.ndarray | None
+    bodies: dict
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.bodies)
+
+    @property
+    def num_frames(self) -> int:
+        return int(next(iter(self.status.values())).shape[0])
+
+    def tracked(self, name: str) -> np.ndarray:
+        """`(T,)` bool: frames where `name` was tracked (any recovery stage)."""
+        return self.status[name] <= TrackStatus.REDETECTED
+
+    def messages(self, name: str) -> list[str]:
+        return [TrackStatus(int(s)).message for s in self.status[name]]
+
+    def summary(self) -> str:
+        lines = [f"{self.num_frames} frame(s)"]
+        for name in self.bodies:
+            st = self.status[name]
+            lines.append(f"  {name}: {np.mean(st <= TrackStatus.REDETECTED) * 100:.2f}% "
+                         f"tracked")
+            for s in TrackStatus:
+                k = int(np.sum(st == s))
+                if k:
+                    lines.append(f"    {s.name:<18} {k:>7}  {s.message}")
+        return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def _check_bodies(bodies) -> dict:
+    if isinstance(bodies, RigidBody):
+        bodies = [bodies]
+    if isinstance(bodies, Mapping):
+        items = list(bodies.items())
+    else:
+        items = [(b.name, b) for b in bodies]
+    if not items:
+        raise ValueError("track: no bodies given.")
+    out = {}
+    for name, b in items:
+        if not isinstance(b, RigidBody):
+            raise TypeError(f"track: bodies must be RigidBody objects; got {type(b).__name__}.")
+        if not name:
+            raise ValueError("track: every body needs a name (RigidBody(..., name='femur') or "
+                             "a dict {name: body}).")
+        if name in out:
+            raise ValueError(f"track: two bodies are named {name!r}.")
+        out[name] = b
+    return out
+
+
+def _check_initial(initial_px, bodies: dict) -> dict:
+    if not isinstance(initial_px, Mapping):
+        if len(bodies) == 1:
+            initial_px = {next(iter(bodies)): initial_px}
+        else:
+            raise TypeError("track: initial_px must map each body name to its (n, 2) first-"
+                            "frame bead positions.")
+    out = {}
+    for name, body in bodies.items():
+        if name not in initial_px:
+            raise ValueError(f"track: no initial bead positions for body {name!r} (have: "
+                             f"{sorted(initial_px)}).")
+        px = np.asarray(initial_px[name], dtype=np.float64)
+        n = body.markers_mm.shape[0]
+        if px.ndim != 2 or px.shape[1] != 2:
+            raise ValueError(f"track: initial_px[{name!r}] must have shape ({n}, 2); got "
+                             f"{px.shape}.")
+        if px.shape[0] != n:
+            raise ValueError(f"track: body {name!r} has {n} markers but {px.shape[0]} initial "
+                             f"positions were given; give one row per marker in the body's "
+                             f"order, NaN for a bead not visible in the first frame.")
+        if np.count_nonzero(np.all(np.isfinite(px), axis=1)) < 4:
+            raise ValueError(f"track: body {name!r}: at least 4 initial bead positions are "
+                             f"needed; got {np.count_nonzero(np.all(np.isfinite(px), axis=1))}.")
+        extra = set(initial_px) - set(bodies)
+        if extra:
+            raise ValueError(f"track: initial_px names unknown bodies: {sorted(extra)}.")
+        out[name] = px
+    return out
+
+
+def _frame_times(times_s, fps, num):
+    if times_s is not None and fps is not None:
+        raise ValueError("track: give times_s or fps, not both.")
+    if fps is not None:
+        if not (np.isfinite(fps) and fps > 0):
+            raise ValueError(f"track: fps must be positive; got {fps!r}.")
+        return np.arange(num) / float(fps)
+    if times_s is None:
+        return None
+    t = np.asarray(times_s, dtype=np.float64)
+    if t.shape != (num,):
+        raise ValueError(f"track: times_s must have shape ({num},); got {t.shape}.")
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        raise ValueError("track: times_s must be finite and strictly increasing.")
+    return t
+
+
+def _read_frame(frames, i, shape):
+    """Frame `i` as a 2D numeric array, or None with the reason it is unusable."""
+    try:
+        img = np.asarray(frames[i])
+    except Exception as exc:  # a lazy reader's decode error: report it, keep going
+        return None, f"unreadable: {exc}"
+    if img.ndim != 2:
+        return None, f"shape {img.shape} is not 2D"
+    if shape is not None and img.shape != shape:
+        return None, f"shape {img.shape} differs from the first frame's {shape}"
+    if img.dtype == bool or not (np.issubdtype(img.dtype, np.integer)
+                                 or np.issubdtype(img.dtype, np.floating)):
+        return None, f"dtype {img.dtype} is not numeric"
+    lo, hi = img.min(), img.max()
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return None, "contains NaN or inf"
+    if lo == hi:
+        return None, "blank or saturated (constant)"
+    return img, ""
+
+
+def _quat_from_matrix(r):
+    """Unit quaternion (w, x, y, z) of a rotation matrix (NumPy, Shepperd's method)."""
+    tr = np.trace(r)
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
+    else:
+        i = int(np.argmax(np.diag(r)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(max(1.0 + r[i, i] - r[j, j] - r[k, k], 1e-300))
+        q = [0.0] * 4
+        q[0] = (r[k, j] - r[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (r[j, i] + r[i, j]) / s
+        q[1 + k] = (r[k, i] + r[i, k]) / s
+    q = np.asarray(q)
+    return q / np.linalg.norm(q)
+
+
+def _matrix_from_quat(q):
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def _rotation_about(axis, angle):
+    a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)
+
+
+def _angle_deg(r1, r0):
+    c = (np.trace(r1 @ r0.T) - 1.0) / 2.0
+    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
+
+
+class _BodyState:
+    """What the loop remembers of one body."""
+
+    def __init__(self, name, body, num_frames, slot):
+        self.name = name
+        self.body = body
+        self.slot = slot
+        self.n = int(body.markers_mm.shape[0])
+        self.radius_mm = np.asarray(body.radius_mm, np.float64)
+        self.markers = np.asarray(body.markers_mm, np.float64)
+        self.centroid_body = self.markers.mean(axis=0)
+        self.last = None  # (frame, quat, trans, R, world (n,3))
+        self.before = None
+        self.area = np.full(self.n, np.nan)
+        self.intensity = np.full(self.n, np.nan)
+        self.centroids = np.full((num_frames, self.n, 2), np.nan)
+        self.detected = np.full((num_frames, self.n, 2), np.nan)
+        self.status = np.full(num_frames, TrackStatus.BAD_FRAME, np.int32)
+        self.rms = np.full(num_frames, np.nan)
+        self.quat = np.full((num_frames, 4), np.nan)
+        self.trans = np.full((num_frames, 3), np.nan)
+
+
+class _Tracker:
+    def __init__(self, bodies: dict, geometry, params: TrackingParams, times, distortion):
+        self.bodies = bodies
+        self.params = params
+        self.times = times
+        self.distortion = distortion
+        self.solver = FrameSolver([b.markers_mm for b in bodies.values()], geometry,
+                                  steps=params.gn_steps)
+        self.geometry = geometry
+
+    # -- prediction ---------------------------------------------------------------------
+    def _elapsed(self, f_from, f_to):
+        if self.times is None:
+            return float(f_to - f_from)
+        return float(self.times[f_to] - self.times[f_from])
+
+    def predict(self, st: _BodyState, f):
+        """Predicted world markers (eq. 4 generalised to uneven gaps), init pose."""
+        f1, q1, t1, r1, x1 = st.last
+        x = x1
+        if st.before is not None and f - f1 <= self.params.max_extrapolation_frames:
+            f0, _, _, _, x0 = st.before
+            alpha = self._elapsed(f1, f) / max(self._elapsed(f0, f1), 1e-12)
+            x = x1 + alpha * (x1 - x0)
+        return x, q1, t1
+
+    def to_image(self, pts):
+        px, depth = self.solver.project(pts)
+        if self.distortion is not None:
+            ok = np.all(np.isfinite(px), axis=-1)
+            d = np.full_like(px, np.nan)
+            if np.any(ok):
+                d[ok] = np.asarray(self.distortion.distort(px[ok]))
+            px = d
+        return px, depth
+
+    def to_ideal(self, px):
+        if self.distortion is None:
+            return px
+        ok = np.all(np.isfinite(px), axis=-1)
+        out = np.full_like(px, np.nan)
+        if np.any(ok):
+            out[ok] = np.asarray(self.distortion.undistort(px[ok]))
+        return out
+
+    def radius_px(self, st: _BodyState, depth):
+        f = float(np.mean(self.solver.f))
+        d = np.where(np.isfinite(depth) & (depth > 1e-3), depth, np.nanmedian(depth))
+        return np.clip(st.radius_mm * f / d, 0.5, None)
+
+    # -- one attempt ----------------------------------------------------------------------
+    def detect(self, img, st, pred_px, radius, scale=1.0):
+        dp = self.params.detection
+        if scale != 1.0:
+            w = int(math.ceil(dp.window_for(float(np.max(radius))) * scale)) | 1
+            dp = dataclasses.replace(dp, window_px=w)
+        return detect_markers(img, pred_px, radius, params=dp, previous_area_px=st.area,
+                              previous_intensity=st.intensity)
+
+    def register(self, sts, q0, t0, pixels):
+        """Solve all given bodies from their inits; returns per-body results."""
+        b, nmax = self.solver.shape
+        quat = np.tile(np.array([1.0, 0, 0, 0]), (b, 1))
+        trans = np.tile(np.array([0.0, 0.0, 1000.0]), (b, 1))
+        px = np.zeros((b, nmax, 2))
+        w = np.zeros((b, nmax))
+        for st in sts:
+            k = st.slot
+            quat[k], trans[k] = q0[st.name], t0[st.name]
+            ideal = self.to_ideal(pixels[st.name])
+            ok = np.all(np.isfinite(ideal), axis=1)
+            px[k, : st.n] = np.where(ok[:, None], ideal, 0.0)
+            w[k, : st.n] = ok
+        out = self.solver.solve(quat, trans, px, w)
+        res = {}
+        for st in sts:
+            k = st.slot
+            nvis = int(w[k].sum())
+            cost = float(out[4][k])
+            rms = math.sqrt(cost / nvis) if nvis >= 4 and math.isfinite(cost) else math.inf
+            res[st.name] = dict(quat=out[0][k], trans=out[1][k], R=out[2][k],
+                                world=out[3][k, : st.n], rms=rms, nvis=nvis,
+                                resid=out[5][k, : st.n])
+        return res
+
+    def motion_ok(self, st: _BodyState, f, r):
+        p = self.params
+        if st.last is None:
+            return True
+        f1, _, t1, r1, _ = st.last
+        if self.times is not None:
+            dt = self._elapsed(f1, f)
+            lim_t = p.max_speed_mm_s * dt + p.motion_margin_mm
+            lim_r = p.max_angular_speed_deg_s * dt + p.motion_margin_deg
+        elif p.max_step_mm is not None:
+            lim_t = p.max_step_mm * (f - f1) + p.motion_margin_mm
+            lim_r = math.inf
+        else:
+            return True
+        c1 = r1 @ st.centroid_body + t1
+        c = r["R"] @ st.centroid_body + r["trans"]
+        return (np.linalg.norm(c - c1) <= lim_t) and (_angle_deg(r["R"], r1) <= lim_r)
+
+    def evaluate(self, st, f, det_px, r):
+        """Failure tests; may drop outlying beads. Returns (status or None, result, px)."""
+        p = self.params
+        px = det_px.copy()
+        if r["nvis"] < 4:
+            return TrackStatus.TOO_FEW_MARKERS, r, px
+        drops = 0
+        while r["rms"] > p.max_rms_px and drops < p.drop_outliers and r["nvis"] > 4:
+            resid = np.where(np.all(np.isfinite(px), axis=1), r["resid"], -1.0)
+            worst = int(np.argmax(resid))
+            px[worst] = np.nan
+            r = self.register([st], {st.name: r["quat"]}, {st.name: r["trans"]},
+                              {st.name: px})[st.name]
+            drops += 1
+        if r["rms"] > p.max_rms_px:
+            return TrackStatus.HIGH_RESIDUAL, r, px
+        if not self.motion_ok(st, f, r):
+            return TrackStatus.EXCESSIVE_MOTION, r, px
+        return None, r, px
+
+    # -- recovery -------------------------------------------------------------------------
+    def starts(self, st, f):
+        """Start poses for re-matching: the prediction and the last pose, each also turned
+        about the beam axis through the body's centroid (the in-plane rotation is what a
+        lost body has most likely changed) by ±10°, ±20°, ±30°."""
+        _, q_last, t_last, r_last, _ = st.last
+        x_pred, _, _ = self.predict(st, f)
+        # a rigid pose for the extrapolated points: last rotation, shifted to their centroid
+        t_pred = t_last + (x_pred.mean(axis=0) - st.last[4].mean(axis=0))
+        axis = self.solver.frame[2]
+        out = []
+        for angle in (0.0, 10.0, -10.0, 20.0, -20.0, 30.0, -30.0):
+            rot = _rotation_about(axis, math.radians(angle))
+            for t0 in (t_pred, t_last):
+                c = r_last @ st.centroid_body + t0
+                r = rot @ r_last
+                t = c - r @ st.centroid_body
+                out.append((_quat_from_matrix(r), t))
+        return out
+
+    def _assign(self, pred, blobs, gate):
+        """Each marker to its nearest free blob within `gate` px (greedy by distance)."""
+        px = np.full(pred.shape, np.nan)
+        if not len(blobs):
+            return px
+        d = np.linalg.norm(pred[:, None, :] - blobs[None, :, :], axis=2)
+        d = np.where(np.isfinite(d), d, np.inf)
+        used = set()
+        for flat in np.argsort(d, axis=None):
+            m, k = np.unravel_index(flat, d.shape)
+            if d[m, k] > gate:
+                break
+            if np.isfinite(px[m, 0]) or k in used:
+                continue
+            px[m] = blobs[k]
+            used.add(k)
+        return px
+
+    def rematch(self, img, st, f, blobs, starts):
+        """Full-frame re-matching to the body model.
+
+        For every start pose the projected markers are shifted in the image so that one
+        marker lands on one blob (every marker–blob pair is a hypothesis); the shift that puts
+        the most markers within a few pixels of a blob wins (a RANSAC-like vote, exhaustive
+        because it is small: markers × blobs shifts per start). Its matches seed the
+        registration, refined by two rounds of nearest-blob re-assignment, then the beads are
+        measured again in normal windows and the failure tests applied.
+        """
+        p = self.params
+        if len(blobs) < 4:
+            return None
+        best = None  # (inliers, -spread, matched px, q, t)
+        for q0, t0 in starts:
+            world = st.markers @ _matrix_from_quat(q0).T + t0
+            pred, depth = self.to_image(world)
+            ok = np.all(np.isfinite(pred), axis=1)
+            if ok.sum() < 4:
+                continue
+            radius = float(np.median(self.radius_px(st, depth)))
+            tol = max(2.0 * radius, 4.0)
+            pr = pred[ok]
+            shifts = (blobs[None, :, :] - pr[:, None, :]).reshape(-1, 2)  # (n·B, 2)
+            moved = pr[None, :, :] + shifts[:, None, :]  # (S, n, 2)
+            dist = np.linalg.norm(moved[:, :, None, :] - blobs[None, None, :, :], axis=3)
+            dmin = dist.min(axis=2)  # (S, n)
+            inl = (dmin < tol).sum(axis=1)
+            score = inl - (np.where(dmin < tol, dmin, 0.0).sum(axis=1) / (tol * st.n + 1.0))
+            k = int(np.argmax(score))
+            if best is None or score[k] > best[0]:
+                best = (score[k], q0, t0, pred + shifts[k], tol)
+        if best is None or best[0] < 4:
+            return None
+        _, q, t, pred, tol = best
+        px = self._assign(pred, blobs, tol)
+        r = None
+        for _ in range(3):
+            if np.count_nonzero(np.all(np.isfinite(px), axis=1)) < 4:
+                return None
+            r = self.register([st], {st.name: q}, {st.name: t}, {st.name: px})[st.name]
+            q, t = r["quat"], r["trans"]
+            pred, _ = self.to_image(r["world"])
+            px = self._assign(pred, blobs, max(3.0 * p.max_rms_px + 2.0, 3.0))
+        # measure the beads properly around the re-matched positions
+        pred, depth = self.to_image(r["world"])
+        det = self.detect(img, st, pred, self.radius_px(st, depth))
+        r2 = self.register([st], {st.name: q}, {st.name: t},
+                           {st.name: det.centroids_px})[st.name]
+        status, r2, used_px = self.evaluate(st, f, det.centroids_px, r2)
+        return status, r2, used_px, det
+
+    # -- the loop -------------------------------------------------------------------------
+    def accept(self, st, f, r, px, det, status):
+        st.status[f] = status
+        st.centroids[f] = px
+        st.rms[f] = r["rms"]
+        st.quat[f], st.trans[f] = r["quat"], r["trans"]
+        if st.last is not None and st.last[0] != f:
+            st.before = st.last
+        st.last = (f, r["quat"], r["trans"], r["R"], r["world"])
+        ok = np.all(np.isfinite(px), axis=1)
+        st.area = np.where(ok, det.area_px, st.area)
+        st.intensity = np.where(ok, det.mean_intensity, st.intensity)
+
+    def first_frame(self, img, states, initial):
+        for st in states:
+            clicks = initial[st.name]
+            ok = np.all(np.isfinite(clicks), axis=1)
+            # a provisional pose from the clicks gives the depth, hence the bead radius in px
+            pose0 = initial_pose(st.body, self.to_ideal(np.where(ok[:, None], clicks, np.nan)),
+                                 self.geometry, mask=ok)
+            q0 = np.asarray(pose0.quaternion_wxyz)
+            t0 = np.asarray(pose0.translation_mm)
+            if not np.all(np.isfinite(q0)):
+                raise ValueError(f"track: no initial pose for body {st.name!r} from its "
+                                 f"initial positions (check their order and the geometry).")
+            world = np.asarray(pose0.apply(st.body.markers_mm))
+            _, depth = self.to_image(world)
+            radius = self.radius_px(st, depth)
+            det = self.detect(img, st, np.where(ok[:, None], clicks, np.nan), radius)
+            r = self.register([st], {st.name: q0}, {st.name: t0},
+                              {st.name: det.centroids_px})[st.name]
+            st.detected[0] = det.centroids_px
+            status, r, px = self.evaluate(st, 0, det.centroids_px, r)
+            if status is None:
+                self.accept(st, 0, r, px, det, TrackStatus.TRACKED)
+            else:
+                raise ValueError(
+                    f"track: body {st.name!r} could not be registered in the first frame "
+                    f"({status.message}; {det.num_found} of {st.n} beads found, rms "
+                    f"{r['rms']:.3g} px). Check the initial positions (u = column, v = row, "
+                    f"top-left pixel centre at (0, 0)), the marker order, the polarity "
+                    f"('{self.params.detection.polarity}') and the geometry.")
+
+    def frame(self, img, f, states):
+        p = self.params
+        preds, q0, t0, dets, radii = {}, {}, {}, {}, {}
+        for st in states:
+            x, q, t = self.predict(st, f)
+            pred, depth = self.to_image(x)
+            radius = self.radius_px(st, depth)
+            det = self.detect(img, st, pred, radius)
+            preds[st.name], q0[st.name], t0[st.name] = pred, q, t
+            dets[st.name], radii[st.name] = det, radius
+        res = self.register(states, q0, t0, {k: d.centroids_px for k, d in dets.items()})
+        blobs = None
+        for st in states:
+            det = dets[st.name]
+            st.detected[f] = det.centroids_px
+            status, r, px = self.evaluate(st, f, det.centroids_px, res[st.name])
+            if status is None:
+                self.accept(st, f, r, px, det, TrackStatus.TRACKED)
+                continue
+            # recovery 1: widen the search windows around the prediction
+            det = self.detect(img, st, preds[st.name], radii[st.name], scale=p.widen_factor)
+            r = self.register([st], q0, t0, {st.name: det.centroids_px})[st.name]
+            st.detected[f] = det.centroids_px
+            status2, r, px = self.evaluate(st, f, det.centroids_px, r)
+            if status2 is None:
+                self.accept(st, f, r, px, det, TrackStatus.WIDENED)
+                continue
+            # recovery 2: every bead-like blob in the frame, re-matched to the body model
+            if p.full_frame_recovery:
+                if blobs is None:
+                    rad = float(np.median(np.concatenate([radii[s.name] for s in states])))
+                    blobs = detect_blobs(img, rad, params=p.detection, max_blobs=400)
+                # blobs claimed by the bodies already tracked in this frame are not candidates
+                free = blobs
+                for other in states:
+                    if other is not st and other.status[f] <= TrackStatus.REDETECTED:
+                        c = other.centroids[f][np.all(np.isfinite(other.centroids[f]), axis=1)]
+                        if len(c) and len(free):
+                            d = np.linalg.norm(free[:, None] - c[None], axis=2).min(axis=1)
+                            free = free[d > 2.0]
+                cand = self.rematch(img, st, f, free, self.starts(st, f))
+                if cand is not None:
+                    status3, r3, px3, det3 = cand
+                    st.detected[f] = det3.centroids_px
+                    if status3 is None:
+                        self.accept(st, f, r3, px3, det3, TrackStatus.REDETECTED)
+                        continue
+            st.status[f] = status
+            st.rms[f] = res[st.name]["rms"] if math.isfinite(res[st.name]["rms"]) else np.nan
+
+
+def _progress(total, enabled):
+    if enabled is None:
+        enabled = total >= 500 and sys.stderr.isatty()
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc="track", unit="frame", leave=False)
+
+
+def track(frames, bodies: Sequence[RigidBody] | Mapping[str, RigidBody], geometry: XrayGeometry,
+          initial_px, *, params: TrackingParams | None = None, times_s=None, fps=None,
+          distortion=None, sigma_px=None, progress: bool | None = None) -> Track:
+    """Track one or more bead-marked bodies through a radiograph sequence (thesis Fig. 2-3).
+
+    Arguments:
+        frames: `(T, H, W)` array, a `diffpose.io.Radiographs` (read lazily, one frame at a
+            time), or any sequence of `(H, W)` arrays.
+        bodies: named `RigidBody` objects (a list using each body's `name`, or a dict).
+        geometry: the calibrated `XrayGeometry` (ideal pinhole; see `distortion`).
+        initial_px: `{name: (n, 2)}` the beads' `(u, v)` in the first frame (the thesis'
+            clicks), one row per marker in the body's order, NaN for beads not visible; at
+            least 4 per body. Detection refines them.
+        params: `TrackingParams`.
+        times_s, fps: frame times (s) or a constant frame rate, for the motion test and the
+            extrapolation over gaps; neither: frames are taken as evenly spaced and the motion
+            test uses `params.max_step_mm` (off by default).
+        distortion: optional image-intensifier distortion model with `distort(px)` and
+            `undistort(px)` methods on `(k, 2)` pixel arrays: detection works in the distorted
+            image, registration on undistorted centroids.
+        sigma_px: centroid noise for the final solve's covariances (None: estimated).
+        progress: show a progress bar (None: on for ≥ 500 frames on a terminal).
+
+    Returns:
+        `Track`. Every frame gets a status per body; tracking goes on past bad and lost frames.
+    """
+    params = TrackingParams() if params is None else params
+    if not isinstance(geometry, XrayGeometry):
+        raise TypeError(f"track: geometry must be an XrayGeometry; got "
+                        f"{type(geometry).__name__}.")
+    bodies = _check_bodies(bodies)
+    initial = _check_initial(initial_px, bodies)
+    try:
+        num = len(frames)
+    except TypeError:
+        raise TypeError("track: frames must be an array (T, H, W), a Radiographs object or a "
+                        "sequence of 2D arrays.") from None
+    if num == 0:
+        raise ValueError("track: no frames.")
+    if distortion is not None and not (hasattr(distortion, "distort")
+                                       and hasattr(distortion, "undistort")):
+        raise TypeError("track: distortion must have distort(px) and undistort(px) methods.")
+    times = _frame_times(times_s, fps, num)
+    tracker = _Tracker(bodies, geometry, params, times, distortion)
+    states = [_BodyState(name, b, num, k) for k, (name, b) in enumerate(bodies.items())]
+
+    img0, why = _read_frame(frames, 0, None)
+    if img0 is None:
+        raise ValueError(f"track: the first frame is not usable ({why}); tracking starts from "
+                         f"the first frame's initial positions.")
+    shape = img0.shape
+    bar = _progress(num, progress)
+    tracker.first_frame(img0, states, initial)
+    if bar is not None:
+        bar.update(1)
+    for f in range(1, num):
+        img, why = _read_frame(frames, f, shape)
+        if img is None:
+            for st in states:
+                st.status[f] = TrackStatus.BAD_FRAME
+        else:
+            tracker.frame(img, f, states)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+
+    poses, fits = {}, {}
+    for st in states:
+        ok = st.status <= TrackStatus.REDETECTED
+        loop_pose = Pose(np.where(ok[:, None], st.quat, np.nan),
+                         np.where(ok[:, None], st.trans, np.nan))
+        if params.final_solve and np.any(ok):
+            ideal = tracker.to_ideal(st.centroids.reshape(-1, 2)).reshape(st.centroids.shape)
+            ideal = np.where(ok[:, None, None], ideal, np.nan)
+            # init for lost frames: any tracked pose (their pixels are NaN anyway)
+            k = int(np.argmax(ok))
+            qi = np.where(ok[:, None], st.quat, st.quat[k])
+            ti = np.where(ok[:, None], st.trans, st.trans[k])
+            fit = solve_sequence(st.body, ideal, geometry, init=Pose(qi, ti), sigma_px=sigma_px)
+            fits[st.name] = fit
+            poses[st.name] = fit.pose
+        else:
+            fits[st.name] = None
+            poses[st.name] = loop_pose
+    return Track(poses=poses, fits=fits,
+                 centroids_px={st.name: st.centroids for st in states},
+                 detected_px={st.name: st.detected for st in states},
+                 status={st.name: st.status for st in states},
+                 rms_px={st.name: st.rms for st in states}, times_s=times,
+                 bodies=dict(bodies))

@@ -1,0 +1,209 @@
+"""Bead identification and measurement (thesis §2.2.2): kernel, accuracy, polarity, overlap,
+full-frame mode and bad input."""
+
+import numpy as np
+import pytest
+
+import diffpose as dp
+from diffpose.images import DetectionParams, detect_blobs, detect_markers, log_kernel
+from diffpose.simulate._radiograph import ImagingParams, render_frames
+
+
+def _matlab_log(size, sigma):
+    """Matlab's fspecial('log', size, sigma), written out from its documentation."""
+    half = (size - 1) / 2
+    x, y = np.meshgrid(np.arange(-half, half + 1), np.arange(-half, half + 1))
+    hg = np.exp(-(x**2 + y**2) / (2 * sigma**2))
+    hg[hg < np.finfo(float).eps * hg.max()] = 0
+    hg = hg / hg.sum()
+    h = hg * (x**2 + y**2 - 2 * sigma**2) / sigma**4
+    return h - h.sum() / h.size
+
+
+@pytest.mark.parametrize("size,sigma", [(9, 2.2), (15, 2.2), (5, 0.5), (21, 3.0)])
+def test_log_kernel_is_inverted_matlab_log(size, sigma):
+    k = log_kernel(size, sigma)
+    np.testing.assert_allclose(k, -_matlab_log(size, sigma), atol=1e-7)
+    assert abs(k.sum()) < 1e-6
+    assert k[size // 2, size // 2] == k.max() > 0  # inverted: a bright blob gives a peak
+    np.testing.assert_allclose(log_kernel(size, sigma, inverted=False), -k)
+
+
+def test_log_kernel_rejects_even_size():
+    with pytest.raises(ValueError, match="odd"):
+        log_kernel(8, 2.2)
+
+
+@pytest.fixture(scope="module")
+def knee_scene():
+    return dp.simulate.knee_flexion_sequence(fps=30, cycles=0.25, seed=3)
+
+
+def _errors(frames, truth, polarity="bright", every=1, jitter=1.5, centroid="refined"):
+    rng = np.random.default_rng(0)
+    errs = []
+    params = DetectionParams(polarity=polarity, centroid=centroid)
+    for f in range(0, frames.shape[0], every):
+        for tt in truth.values():
+            pred = tt.centres_px[f] + rng.normal(0.0, jitter, tt.centres_px[f].shape)
+            d = detect_markers(frames[f], pred, tt.radius_px[f], params=params)
+            e = np.where(tt.visible[f][:, None] & ~tt.overlapped[f][:, None],
+                         d.centroids_px - tt.centres_px[f], np.nan)
+            assert np.all(d.found[tt.visible[f] & ~tt.overlapped[f]])
+            errs.append(e)
+    return np.concatenate(errs)
+
+
+def test_noise_free_centroids_are_exact_on_flat_background(knee_scene):
+    params = ImagingParams(photons_per_pixel=1e9, electronic_noise=0.0, exposure_s=0.0,
+                           background="flat", bit_depth=16)
+    frames, truth = render_frames(knee_scene.geometry, knee_scene, params, seed=1)
+    e = _errors(frames, truth, every=3)
+    assert np.sqrt(np.nanmean(e**2)) < 0.01
+    assert np.nanmax(np.abs(e)) < 0.03
+
+
+@pytest.mark.parametrize("polarity,response", [("bright", "log"), ("dark", "linear")])
+def test_centroid_error_at_clinical_dose(knee_scene, polarity, response):
+    """1 mm Ta beads (≈ 3.7 px radius), textured anatomy, quantum + electronic noise.
+    At 16,000 photons a pixel (bead peak SNR ≈ 14) the RMS error is below 0.1 px."""
+    params = ImagingParams(polarity=polarity, response=response, photons_per_pixel=16000.0)
+    frames, truth = render_frames(knee_scene.geometry, knee_scene, params, seed=2)
+    e = _errors(frames, truth, polarity=polarity)
+    rms = np.sqrt(np.nanmean(e**2))
+    assert rms < 0.1, rms
+    # the thesis' component centroid (eqs. 8-9 over the thresholded pixels) is noisier
+    e_c = _errors(frames, truth, polarity=polarity, centroid="component", every=2)
+    assert np.sqrt(np.nanmean(e_c**2)) > rms
+
+
+def test_wrong_polarity_finds_nothing_useful(knee_scene):
+    params = ImagingParams(polarity="dark", response="linear", photons_per_pixel=16000.0)
+    frames, truth = render_frames(knee_scene.geometry, knee_scene, params, seed=2)
+    tt = truth["femur"]
+    d = detect_markers(frames[0], tt.centres_px[0], tt.radius_px[0],
+                       params=DetectionParams(polarity="bright"))
+    err = np.linalg.norm(d.centroids_px - tt.centres_px[0], axis=1)
+    assert not np.any(err < 0.5)
+
+
+def _disc_image(centres, radius, shape=(120, 160), contrast=300.0, noise=0.0, seed=0):
+    """Analytic partial-volume spheres (chord length, 5×5 supersampled) on a flat level."""
+    rows, cols = shape
+    ss = 5
+    o = (np.arange(ss) + 0.5) / ss - 0.5
+    yy, xx = np.mgrid[0:rows, 0:cols]
+    img = np.full(shape, 1000.0)
+    for u, v in centres:
+        du = xx[:, :, None, None] + o[None, None, None, :] - u
+        dv = yy[:, :, None, None] + o[None, None, :, None] - v
+        chord = 2 * np.sqrt(np.clip(radius**2 - du**2 - dv**2, 0, None))
+        img += contrast * chord.mean(axis=(2, 3)) / (2 * radius)
+    img += np.random.default_rng(seed).normal(0.0, noise, shape) if noise else 0.0
+    return img
+
+
+def test_overlapping_windows_never_share_a_blob():
+    centres = np.array([[60.3, 50.6], [68.8, 52.1], [110.0, 80.0]])
+    img = _disc_image(centres, 2.5)
+    # both predictions of the close pair lie nearer the first bead
+    pred = np.array([[61.0, 51.0], [63.5, 51.5], [109.0, 79.0]])
+    d = detect_markers(img, pred, 2.5)
+    assert d.found.all()
+    np.testing.assert_allclose(d.centroids_px, centres, atol=0.05)
+    # two markers predicted on one single bead: one gets it, the other is not found
+    d2 = detect_markers(_disc_image(centres[:1], 2.5), np.array([[60.0, 50.0], [61.0, 51.0]]),
+                        2.5)
+    assert d2.found.tolist().count(True) == 1
+    assert d2.reason[~d2.found][0] == 4
+    assert "taken" in d2.messages()[int(np.argmin(d2.found))]
+
+
+def test_reasons_for_missing_markers():
+    img = _disc_image([[40.0, 40.0]], 2.0, noise=2.0)
+    pred = np.array([[40.0, 40.0], [np.nan, 3.0], [-200.0, 40.0], [120.0, 90.0]])
+    d = detect_markers(img, pred, 2.0)
+    assert d.found.tolist() == [True, False, False, False]
+    assert d.reason[1] == 5 and d.reason[2] == 1
+    assert d.reason[3] in (2, 3)
+    assert np.all(np.isnan(d.centroids_px[1:]))
+    assert d.num_found == 1
+
+
+def test_area_criterion_rejects_large_blobs():
+    img = _disc_image([[60.0, 60.0]], 9.0)
+    d = detect_markers(img, np.array([[60.0, 60.0]]), 2.0)
+    assert not d.found[0] and d.reason[0] == 3
+
+
+def test_ranking_eq10():
+    from diffpose.images._detect import _scores
+
+    p = DetectionParams()
+    dist = np.array([1.0, 3.0, 5.0])
+    area = np.array([30.0, 20.0, 10.0])
+    mean = np.array([900.0, 500.0, 700.0])
+    # no history: distance (0.6) and area vs the expected area (0.2), renormalised
+    s0 = _scores(dist, area, mean, np.nan, np.nan, 20.0, p)
+    # (candidates 0 and 2 tie on area: both 10 from the expected 20)
+    np.testing.assert_allclose(s0, np.array([0.6 + 0.2 * 0.25, 0.6 * 0.5 + 0.2, 0.2 * 0.25])
+                               / 0.8)
+    # history favours the second candidate on area and intensity: 0.3 + 0.2 + 0.2 beats 0.6
+    s1 = _scores(dist, area, mean, 20.0, 520.0, 20.0, p)
+    assert np.argmax(s1) == 1
+    np.testing.assert_allclose(s1[1], 0.7)
+    # ties share their rank
+    s2 = _scores(np.array([2.0, 2.0]), np.array([5.0, 5.0]), np.array([1.0, 1.0]), np.nan,
+                 np.nan, 5.0, p)
+    np.testing.assert_allclose(s2, [0.5, 0.5])
+
+
+def test_detect_blobs_full_frame_with_circular_field():
+    geometry = dp.XrayGeometry.from_sid(1000.0, (0.3, 0.3), (400, 400))
+    params = ImagingParams.image_intensifier((400, 400), photons_per_pixel=20000.0)
+    rng = np.random.default_rng(5)
+    pts = np.concatenate([rng.uniform(-25, 25, (12, 2)), rng.uniform(690, 710, (12, 1))], axis=1)
+    body = dp.RigidBody(pts - pts.mean(0), 0.6, name="grid")
+    frames, truth = render_frames(geometry, [(body, dp.Pose.from_rotvec(np.zeros(3),
+                                                                        pts.mean(0)))],
+                                  params, seed=0)
+    tt = truth["grid"]
+    rows, cols = frames.shape[1:]
+    yy, xx = np.mgrid[0:rows, 0:cols]
+    mask = (xx - (cols - 1) / 2) ** 2 + (yy - (rows - 1) / 2) ** 2 < (0.47 * min(rows, cols)) ** 2
+    blobs = detect_blobs(frames[0], float(np.median(tt.radius_px)),
+                         params=DetectionParams(polarity="dark"), mask=mask)
+    vis = tt.visible[0] & ~tt.overlapped[0]
+    d = np.linalg.norm(tt.centres_px[0][vis][:, None] - blobs[None], axis=2).min(axis=1)
+    assert np.all(d < 0.5)
+    assert len(blobs) <= vis.sum() + 3  # few false blobs on the textured field
+
+
+@pytest.mark.parametrize("image,match", [
+    (np.zeros((10, 10, 3)), "greyscale"),
+    (np.zeros(10), "2D"),
+    (np.zeros((10, 10), bool), "dtype"),
+    (np.zeros((2, 2)), "too small"),
+])
+def test_bad_images(image, match):
+    with pytest.raises(ValueError, match=match):
+        detect_markers(image, np.zeros((1, 2)), 2.0)
+
+
+def test_bad_arguments():
+    img = np.zeros((30, 30))
+    with pytest.raises(ValueError, match=r"shape \(n, 2\)"):
+        detect_markers(img, np.zeros(2), 2.0)
+    with pytest.raises(ValueError, match="radius_px"):
+        detect_markers(img, np.zeros((2, 2)), [1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="positive"):
+        detect_markers(img, np.zeros((2, 2)), -1.0)
+    with pytest.raises(ValueError, match="polarity"):
+        DetectionParams(polarity="white")
+    with pytest.raises(ValueError, match="sum to 1"):
+        DetectionParams(w_dist=0.9)
+    with pytest.raises(ValueError, match="gamma"):
+        DetectionParams(gamma=1.5)
+    # a blank (constant) image: nothing found, no error
+    d = detect_markers(np.full((40, 40), 7, np.uint16), np.array([[20.0, 20.0]]), 2.0)
+    assert not d.found[0]

@@ -1,0 +1,159 @@
+"""The tracking loop (thesis Fig. 2-3): accuracy, failure tests, recovery and bad input."""
+
+import cv2
+import numpy as np
+import pytest
+
+import diffpose as dp
+from diffpose.images import TrackingParams, TrackStatus, track
+from diffpose.simulate._radiograph import ImagingParams, render_frames
+
+
+@pytest.fixture(scope="module")
+def knee():
+    seq = dp.simulate.knee_flexion_sequence(fps=30, cycles=0.6, seed=4)
+    frames, truth = render_frames(seq.geometry, seq, ImagingParams(photons_per_pixel=16000.0),
+                                  seed=7)
+    clicks = {name: truth[name].centres_px[0] + np.random.default_rng(1).normal(0, 1.0, (8, 2))
+              for name in truth}
+    return seq, frames, truth, clicks
+
+
+def _pose_errors(tr, seq, name):
+    est = tr.poses[name]
+    true = getattr(seq, f"{name}_pose")
+    dt = np.asarray(est.translation_mm) - np.asarray(true.translation_mm)[: dt_len(est)]
+    return dt
+
+
+def dt_len(pose):
+    return pose.translation_mm.shape[0]
+
+
+def test_tracks_both_bones_at_the_bound(knee):
+    seq, frames, truth, clicks = knee
+    tr = track(frames, seq.bodies, seq.geometry, clicks, fps=seq.fps)
+    assert set(tr.names) == {"femur", "tibia"}
+    for name in tr.names:
+        assert np.all(tr.status[name] == TrackStatus.TRACKED), tr.summary()
+        fit = tr.fits[name]
+        assert np.all(np.asarray(fit.status) == dp.Status.OK)
+        # centroids: the measured ones agree with the truth
+        vis = truth[name].visible & ~truth[name].overlapped
+        e = np.where(vis[..., None], tr.centroids_px[name] - truth[name].centres_px, np.nan)
+        assert np.sqrt(np.nanmean(e**2)) < 0.1
+        # poses: errors are consistent with the reported covariance (detector frame)
+        err = _pose_errors(tr, seq, name)
+        cov = np.asarray(fit.covariance_detector(seq.geometry))[:, 3:, 3:]
+        frame = np.asarray(seq.geometry.detector_frame())
+        err_det = err @ frame.T
+        z = err_det / np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
+        assert np.sqrt(np.mean(z**2)) < 2.0
+        assert np.all(np.abs(err_det[:, :2]) < 0.1)  # in plane: tens of micrometres
+        assert np.all(np.abs(err_det[:, 2]) < 2.5)  # out of plane: the weak direction
+    assert "100.00% tracked" in tr.summary()
+
+
+def test_continues_past_bad_and_blank_frames(knee):
+    seq, frames, truth, clicks = knee
+    seq_frames = [f for f in frames]
+    seq_frames[5] = np.zeros_like(frames[5])  # all black
+    seq_frames[6] = np.full_like(frames[6], 4095)  # saturated
+    seq_frames[7] = frames[7][:-1]  # wrong shape
+    seq_frames[8] = frames[8].astype(np.complex64)  # wrong dtype
+    tr = track(seq_frames, seq.bodies, seq.geometry, clicks, fps=seq.fps)
+    for name in tr.names:
+        st = tr.status[name]
+        assert np.all(st[5:9] == TrackStatus.BAD_FRAME)
+        assert np.all(st[9:] <= TrackStatus.REDETECTED)
+        assert np.all(np.isnan(np.asarray(tr.poses[name].translation_mm)[5:9]))
+        assert "bad frame" in tr.messages(name)[5]
+
+
+def _hide(img, centres, radius):
+    """Paint the beads over with a heavily smoothed copy of the frame (no bead left)."""
+    level = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 8.0).astype(img.dtype)
+    img = img.copy()
+    for u, v in centres:
+        r = radius + 3
+        sl = (slice(max(int(v - r), 0), int(v + r) + 1), slice(max(int(u - r), 0),
+                                                              int(u + r) + 1))
+        img[sl] = level[sl]
+    return img
+
+
+def test_occlusions_and_recovery(knee):
+    seq, frames, truth, clicks = knee
+    frames = frames.copy()
+    tt = truth["tibia"]
+    # one tibia bead hidden for frames 3-6: tracked with 7 beads
+    for f in range(3, 7):
+        frames[f] = _hide(frames[f], tt.centres_px[f, :1], tt.radius_px[f, 0])
+    # the whole tibia hidden in frames 10-11: lost, then found again
+    for f in (10, 11):
+        frames[f] = _hide(frames[f], tt.centres_px[f], tt.radius_px[f].max())
+    tr = track(frames, seq.bodies, seq.geometry, clicks, fps=seq.fps)
+    st = tr.status["tibia"]
+    assert np.all(st[3:7] <= TrackStatus.REDETECTED)
+    assert np.all(np.isnan(tr.centroids_px["tibia"][3:7, 0]))
+    assert np.all(st[10:12] == TrackStatus.TOO_FEW_MARKERS)
+    assert np.all(st[12:] <= TrackStatus.REDETECTED), tr.summary()
+    assert np.all(tr.status["femur"] <= TrackStatus.REDETECTED)
+    assert np.mean(st <= TrackStatus.REDETECTED) >= 0.9
+
+
+@pytest.mark.parametrize("gap", [3, 6])
+def test_recovers_after_a_jump(knee, gap):
+    """Frames dropped from the cine: after the gap the extrapolated windows miss (the femur's
+    beads jump by up to ~60 px for a 3-frame gap, ~120 px for 6); widened windows or
+    full-frame re-matching to the body model find them again without user input."""
+    seq, frames, truth, clicks = knee
+    keep = np.r_[0:6, 6 + gap:frames.shape[0]]
+    tr = track(frames[keep], seq.bodies, seq.geometry, clicks, fps=seq.fps)
+    st = tr.status["femur"]
+    assert np.any((st == TrackStatus.WIDENED) | (st == TrackStatus.REDETECTED))
+    assert np.mean(st <= TrackStatus.REDETECTED) >= 0.85, tr.summary()
+    assert np.all(st[-10:] <= TrackStatus.REDETECTED)
+    assert np.all(tr.status["tibia"] <= TrackStatus.REDETECTED)
+    for name in tr.names:
+        ok = tr.status[name] <= TrackStatus.REDETECTED
+        err = np.asarray(tr.poses[name].translation_mm) - np.asarray(
+            getattr(seq, f"{name}_pose").translation_mm)[keep]
+        assert np.all(np.abs(err[ok, :2]) < 0.2)
+
+
+def test_excessive_motion_is_flagged(knee):
+    seq, frames, truth, clicks = knee
+    params = TrackingParams(max_speed_mm_s=1.0, motion_margin_mm=0.05,
+                            full_frame_recovery=False)
+    tr = track(frames[:8], seq.bodies, seq.geometry, clicks, fps=seq.fps, params=params)
+    assert np.any(tr.status["femur"] == TrackStatus.EXCESSIVE_MOTION)
+
+
+def test_bad_input(knee):
+    seq, frames, truth, clicks = knee
+    g = seq.geometry
+    with pytest.raises(ValueError, match="8 markers but 7"):
+        track(frames[:3], seq.bodies, g, {"femur": clicks["femur"][:7],
+                                          "tibia": clicks["tibia"]})
+    with pytest.raises(ValueError, match="no initial bead positions"):
+        track(frames[:3], seq.bodies, g, {"femur": clicks["femur"]})
+    few = clicks["femur"].copy()
+    few[3:] = np.nan
+    with pytest.raises(ValueError, match="at least 4"):
+        track(frames[:3], seq.bodies, g, {"femur": few, "tibia": clicks["tibia"]})
+    with pytest.raises(ValueError, match="first frame is not usable"):
+        track(np.zeros((3, 50, 50)), seq.bodies, g, clicks)
+    with pytest.raises(ValueError, match="could not be registered"):
+        track(frames[:3], seq.bodies, g, {"femur": clicks["femur"][::-1].copy(),
+                                          "tibia": clicks["tibia"]})
+    with pytest.raises(TypeError, match="frames must be"):
+        track(5, seq.bodies, g, clicks)
+    with pytest.raises(ValueError, match="times_s or fps"):
+        track(frames[:3], seq.bodies, g, clicks, fps=30, times_s=np.arange(3))
+    with pytest.raises(ValueError, match="strictly increasing"):
+        track(frames[:3], seq.bodies, g, clicks, times_s=np.zeros(3))
+    with pytest.raises(ValueError, match="needs a name"):
+        track(frames[:3], [dp.RigidBody(seq.femur.markers_mm)], g, clicks["femur"])
+    with pytest.raises(ValueError, match="max_rms_px"):
+        TrackingParams(max_rms_px=-1)
