@@ -326,7 +326,7 @@ def fit_intensifier_distortion(centroids_px, grid_mm=None, *, spacing_mm=None, i
         sigma_rob = MAD_TO_SIGMA * np.median(np.abs(comp - np.median(comp)))
         threshold = max(5.0 * sigma_rob, 3.0 * sigma, 1e-6)
         outliers = np.where(np.isfinite(dist), dist > threshold, False)
-        if not np.any(outliers & used):
+        if not reject_outliers or _pass == 1 or not np.any(outliers & used):
             break
         used = used & ~outliers
         h0 = hn

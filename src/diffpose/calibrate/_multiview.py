@@ -587,7 +587,7 @@ def refine_calibration(geometry: XrayGeometry | None, targets, observations, *, 
         comps = np.where(vis[..., None], comps, np.nan)
         distance = np.sqrt(np.sum(comps**2, axis=-1))
         outliers, threshold = _outliers(distance, comps, used, sigma)
-        if not reject_outliers or not np.any(outliers & used):
+        if not reject_outliers or _pass == 3 or not np.any(outliers & used):
             break
         used = used & ~outliers
         for i, c in enumerate(used.sum(axis=1)):
