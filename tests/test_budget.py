@@ -248,7 +248,7 @@ def test_plot_error_budget(knee, tmp_path):
     fig = plot_error_budget(b, monte_carlo={"bead_count": ([8], b["bead_count"].sd[-1:])},
                             path=path)
     assert path.stat().st_size > 1000
-    assert len(fig.axes) == 4  # two levers, each with a twin axis for rotations
+    assert len(fig.axes) == 4  # two levers x (translations, rotations)
     plt.close(fig)
     with pytest.raises(ValueError, match="no sweeps"):
         plot_error_budget(error_budget(femur, poses, g, 0.1))

@@ -470,11 +470,11 @@ _LEVER_LABELS = {"bead_count": "beads", "spread": "layout scale", "depth_mm":
 
 
 def plot_error_budget(budget: ErrorBudget, *, monte_carlo: dict | None = None, path=None):
-    """One panel per lever of `budget`: translation SDs (µm, log scale; solid) and rotation SDs
-    (millidegrees, dashed, right axis) against the lever.
+    """One column per lever of `budget`: translation SDs (µm, top row) and rotation SDs
+    (millidegrees, bottom row), log scale, against the lever; out-of-plane in red.
 
     `monte_carlo` optionally maps a lever name to `(values, rmse (k, 6))` from `monte_carlo_sd`
-    runs, drawn as markers. Returns the matplotlib `Figure` (saved to `path` if given).
+    runs, drawn as open circles. Returns the matplotlib `Figure` (saved to `path` if given).
     """
     import matplotlib
 
@@ -487,37 +487,35 @@ def plot_error_budget(budget: ErrorBudget, *, monte_carlo: dict | None = None, p
         raise ValueError("plot_error_budget: the budget has no sweeps; pass at least one lever "
                          "to error_budget.")
     names = list(budget.sweeps)
-    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.6), squeeze=False)
-    colours = {"t_u": "C0", "t_v": "C1", "t_out": "C3", "rot_u": "C0", "rot_v": "C1",
-               "rot_out": "C3"}
-    for ax, name in zip(axes[0], names, strict=True):
+    fig, axes = plt.subplots(2, len(names), figsize=(3.3 * len(names), 5.4), squeeze=False,
+                             sharex="col")
+    colours = ("C0", "C1", "C3")
+    for col, name in enumerate(names):
         sw = budget.sweeps[name]
         x = np.degrees(sw.values) if name == "view_rad" else sw.values
-        ax2 = ax.twinx()
-        for i, dof in enumerate(DOF_NAMES):
-            if dof.startswith("t_"):
-                ax.plot(x, sw.sd[:, i] * 1e3, "-", color=colours[dof], label=f"{dof} (µm)")
-            else:
-                ax2.plot(x, np.degrees(sw.sd[:, i]) * 1e3, "--", color=colours[dof], lw=1,
-                         label=f"{dof} (mdeg)")
+        mc = None
         if monte_carlo and name in monte_carlo:
             mv, mr = monte_carlo[name]
-            mv = np.degrees(mv) if name == "view_rad" else np.asarray(mv)
-            mr = np.asarray(mr)
-            for i, dof in enumerate(DOF_NAMES):
-                if dof.startswith("t_"):
-                    ax.plot(mv, mr[:, i] * 1e3, "o", color=colours[dof], ms=5, mfc="none")
-        ax.set_yscale("log")
-        ax2.set_yscale("log")
-        ax.set_xlabel(_LEVER_LABELS.get(name, name))
-        ax.set_ylabel("translation SD (µm)")
-        ax2.set_ylabel("rotation SD (mdeg)")
-        ax.grid(alpha=0.3, which="both")
-    h1, l1 = axes[0][0].get_legend_handles_labels()
-    fig.legend(h1, l1, loc="upper center", ncol=3, fontsize=8, frameon=False)
-    fig.suptitle(f"Cramér–Rao SD, sigma = {budget.sigma_px:g} px (dashed: rotations; "
-                 "circles: Monte Carlo)", fontsize=9, y=0.02, va="bottom")
-    fig.tight_layout(rect=(0, 0.05, 1, 0.92))
+            mc = (np.degrees(mv) if name == "view_rad" else np.asarray(mv), np.asarray(mr))
+        for row, (offset, unit, scale) in enumerate(((3, "µm", 1e3),
+                                                     (0, "mdeg", np.degrees(1.0) * 1e3))):
+            ax = axes[row][col]
+            for k in range(3):
+                i = offset + k
+                ax.plot(x, sw.sd[:, i] * scale, "-", color=colours[k], label=DOF_NAMES[i])
+                if mc is not None:
+                    ax.plot(mc[0], mc[1][:, i] * scale, "o", color=colours[k], mfc="none")
+            ax.set_yscale("log")
+            ax.grid(alpha=0.3, which="both")
+            if col == 0:
+                ax.set_ylabel(f"{'translation' if offset else 'rotation'} SD ({unit})")
+            if row == 1:
+                ax.set_xlabel(_LEVER_LABELS.get(name, name))
+            if col == 0:
+                ax.legend(fontsize=7)
+    fig.suptitle(f"Cramér–Rao SD per DOF (detector axes), sigma = {budget.sigma_px:g} px"
+                 + ("; circles: Monte Carlo" if monte_carlo else ""), fontsize=10)
+    fig.tight_layout()
     if path is not None:
         fig.savefig(path, dpi=120)
     return fig
