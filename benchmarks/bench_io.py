@@ -48,8 +48,17 @@ def synthetic_cine(n, rows, cols, seed=0):
     return out
 
 
-def _timed(fn):
+def _warm(nbytes):
+    """Touch and free a buffer of the cine's size: on this machine the first touch of a
+    fresh large allocation costs ~1.5 s for 572 MiB, which would otherwise be charged to
+    whichever step allocates first, not to decoding."""
+    np.ones(nbytes, np.uint8)
+
+
+def _timed(fn, warm_bytes=0):
     gc.collect()
+    if warm_bytes:
+        _warm(warm_bytes)
     t0 = time.perf_counter()
     result = fn()
     return result, time.perf_counter() - t0
@@ -82,8 +91,8 @@ def bench(path, n, cine_bytes):
         return pydicom.dcmread(path).pixel_array
 
     _, t_it = _timed(iterate)
-    arr, t_arr = _timed(to_array)
-    ref, t_ref = _timed(baseline)
+    arr, t_arr = _timed(to_array, cine_bytes)
+    ref, t_ref = _timed(baseline, 2 * cine_bytes)
     if not np.array_equal(arr.reshape(ref.shape), ref):
         raise SystemExit(f"{path}: lazy frames differ from pydicom's pixel_array")
     del arr, ref

@@ -519,7 +519,8 @@ def _frame_reader(layout: _Layout, plan: _Pixels) -> Callable[[int], np.ndarray]
             raise _error(
                 layout.path, f"frame {i} decoded to shape {arr.shape}, expected {expected}"
             )
-        return _postprocess(arr, plan, base)
+        # pydicom returns a fresh array per call (nothing else holds it): no defensive copy.
+        return _postprocess(arr, plan, base, owned=True)
 
     return read
 
