@@ -49,6 +49,7 @@ def test_noise_part_is_the_crlb(knee):
     np.testing.assert_allclose(b.total_covariance, b.noise_covariance + b.calibration_covariance)
 
 
+@pytest.mark.slow
 def test_world_pose_linearised_matches_monte_carlo(knee, monte_carlo):
     seq, cal = knee
     lin = propagate_calibration(seq.tibia, seq.tibia_pose, seq.geometry, cal, sigma_px=SIGMA,
@@ -62,6 +63,7 @@ def test_world_pose_linearised_matches_monte_carlo(knee, monte_carlo):
     assert np.median(sd_lin[:, 3]) > 0.5
 
 
+@pytest.mark.slow
 def test_relative_kinematics(knee, monte_carlo):
     seq, cal = knee
     kw = dict(sigma_px=SIGMA, reference_pixels=seq.tibia_px_true,
