@@ -334,3 +334,21 @@ def test_low_counts_follow_poisson_skew():
     x = counts - counts.mean()
     assert abs((x ** 3).mean() - lam) < 4.0
     assert abs((x ** 2).mean() - (lam + 1.0)) < 0.2
+
+
+def test_anatomy_moves_with_its_body():
+    # A body translating in-plane by 4 px per frame carries its bone capsule with it.
+    from diffpose.simulate._anatomy import Capsule
+    geom = dp.XrayGeometry.from_sid(1100.0, 0.2, (160, 200))
+    step_mm = 4 * 0.2 * 750 / 1100
+    t = np.stack([np.arange(3) * step_mm, np.zeros(3), np.full(3, 750.0)], -1)
+    pose = dp.Pose(np.tile([1.0, 0, 0, 0], (3, 1)), t)
+    bone = Capsule((0.0, -30.0, 0.0), (0.0, 30.0, 0.0), 6.0, 0.06, 4.0, 0.03)
+    body = SceneBody("b", np.array([[0.0, 0.0, 0.0], [5.0, 20, 0], [-5, -20, 3]]), 0.5,
+                     pose, anatomy=(bone,), mu_per_mm=0.0)
+    params = dataclasses.replace(CLEAN, background="anatomy", background_strength=0.0,
+                                 texture_sd=0.0)
+    r = Renderer(geom, [body], params, times_s=np.arange(3) * 0.1)
+    e0, e2 = (r.expected(k).astype(np.float64) for k in (0, 2))
+    assert e0.min() < 0.7 * e0.max()  # the bone is there
+    np.testing.assert_allclose(e2[20:140, 40:180], e0[20:140, 32:172], rtol=0.01)

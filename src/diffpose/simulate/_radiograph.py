@@ -565,9 +565,9 @@ class Renderer:
 
         bg_rng = np.random.default_rng(bg_seed)
         if params.background == "flat":
-            self._static = np.zeros(self.shape, np.float32)
+            self._neg_static = np.zeros(self.shape, np.float32)
         else:
-            self._static = static_background(self.shape, bg_rng,
+            self._neg_static = -static_background(self.shape, bg_rng,
                                              strength=params.background_strength,
                                              texture_sd=params.texture_sd)
         self._moving = []
@@ -655,8 +655,8 @@ class Renderer:
         return self.num_frames
 
     # --- per frame ----------------------------------------------------------------------------
-    def _attenuation(self, k: int) -> np.ndarray:
-        a = self._static.copy()
+    def _log_transmission(self, k: int) -> np.ndarray:
+        """`−A`, minus the total attenuation (background and beads) of frame `k`."""
         rows, cols = self.shape
         if self._moving:
             size_h = ((cols + 1) // 2, (rows + 1) // 2)
@@ -665,7 +665,10 @@ class Renderer:
                 warped = cv2.warpAffine(canvas, affines[k], size_h, flags=cv2.INTER_LINEAR,
                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
                 acc = warped if acc is None else cv2.add(acc, warped)
-            np.add(a, cv2.resize(acc, (cols, rows), interpolation=cv2.INTER_LINEAR), out=a)
+            a = cv2.subtract(self._neg_static, cv2.resize(acc, (cols, rows),
+                                                          interpolation=cv2.INTER_LINEAR))
+        else:
+            a = self._neg_static.copy()
         if self.params.distortion is not None and not self.params.distortion.is_identity:
             mu, mv = self.params.distortion.remap_maps(self.shape)
             a = cv2.remap(a, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
@@ -686,7 +689,7 @@ class Renderer:
         r_px = self._radius_px[k]
         pad = 1.0 if dist is None else 1.0 + abs(dist.k1) + abs(dist.k2) + 0.05
         spread = np.max(np.linalg.norm(uv_s - mid[None], axis=-1), axis=0)
-        half = np.ceil(r_px * pad * 1.05 + spread + 3.0 * p.psf_sigma_px + 1.5)
+        half = np.ceil(r_px * pad * 1.05 + spread + 4.0 * p.psf_sigma_px + 1.5)
         centre_px = np.rint(mid)
         ok &= np.all(np.isfinite(mid), -1) & (self._mu > 0)
         ok &= (centre_px[:, 0] + half >= 0) & (centre_px[:, 0] - half <= cols - 1) \
@@ -703,14 +706,14 @@ class Renderer:
             sub = (np.arange(ss) + 0.5) / ss - 0.5
             trans = self._patch_transmission(centres[:, sel], centre_px[sel], int(h), sub, dist,
                                              self._radius[sel], self._mu[sel])
-            att = -np.log(np.clip(trans, 1e-12, 1.0)).astype(np.float32)
+            log_t = np.log(np.clip(trans, 1e-12, 1.0)).astype(np.float32)
             for j, bead in enumerate(sel):
                 u0, v0 = int(centre_px[bead, 0]) - h, int(centre_px[bead, 1]) - h
                 u1, v1 = u0 + 2 * h + 1, v0 + 2 * h + 1
                 cu0, cv0, cu1, cv1 = max(u0, 0), max(v0, 0), min(u1, cols), min(v1, rows)
                 if cu0 >= cu1 or cv0 >= cv1:
                     continue
-                a[cv0:cv1, cu0:cu1] += att[j, cv0 - v0:cv1 - v0, cu0 - u0:cu1 - u0]
+                a[cv0:cv1, cu0:cu1] += log_t[j, cv0 - v0:cv1 - v0, cu0 - u0:cu1 - u0]
 
     def _patch_transmission(self, centres, centre_px, h, sub, dist, radius, mu):
         """Pixel-averaged transmission `(k, P, P)` of `k` beads on `P = 2h+1` pixel patches.
@@ -764,37 +767,28 @@ class Renderer:
             # The PSF acts on the continuous image, before the pixels integrate it: blur the
             # supersampled absorption, then average over each pixel. (Blurring the pixel
             # image instead would keep the pixel-sampling bias of small spots, below.)
-            kern = self._psf_matrix(off.size, ss)
+            # All beads' patches stacked into one tall image and blurred at once: each patch
+            # has a margin of > 4 PSF SDs + 1.5 px where the absorption is zero, so what
+            # leaks between neighbours is a Gaussian tail of < 1e-4 of the bead's edge.
             k, n = tr.shape[0], off.size
-            a = (1.0 - tr).astype(np.float64)
-            # both separable passes as single 2-D BLAS products over all beads
-            a = (a.reshape(k * n, n) @ kern.T).reshape(k, n, n)
-            a = (a.transpose(0, 2, 1).reshape(k * n, n) @ kern.T).reshape(k, n, n)
-            tr = 1.0 - a.transpose(0, 2, 1)
+            sigma = p.psf_sigma_px * ss  # in ray samples
+            ksize = 2 * int(math.ceil(4.0 * sigma)) + 1
+            a = np.ascontiguousarray(1.0 - tr, dtype=np.float32).reshape(k * n, n)
+            a = cv2.GaussianBlur(a, (ksize, ksize), sigma, sigmaY=sigma,
+                                 borderType=cv2.BORDER_CONSTANT)
+            tr = 1.0 - a.reshape(k, n, n)
         return tr.reshape(-1, size, ss, size, ss).mean(axis=(2, 4), dtype=np.float64)
-
-    def _psf_matrix(self, n: int, ss: int) -> np.ndarray:
-        key = (n, ss)
-        cache = self.__dict__.setdefault("_psf_cache", {})
-        if key not in cache:
-            sigma = self.params.psf_sigma_px * ss  # in subsamples
-            x = np.arange(-int(math.ceil(5 * sigma)), int(math.ceil(5 * sigma)) + 1)
-            norm = np.exp(-0.5 * (x / sigma) ** 2).sum()
-            o = np.arange(n)
-            cache[key] = np.exp(-0.5 * ((o[:, None] - o[None, :]) / sigma) ** 2) / norm
-        return cache[key]
 
     def expected(self, k: int) -> np.ndarray:
         """Noise-free expected photon counts `(rows, cols)` float32 of frame `k`."""
         k = self._check_index(k)
-        a = self._attenuation(k)
-        np.negative(a, out=a)
+        a = self._log_transmission(k)
         cv2.exp(a, a)
         if self.params.scatter_fraction > 0:
-            mean_t = float(cv2.mean(a, mask=self._inside_u8)[0])
-            a += np.float32(self.params.scatter_fraction * mean_t)
-        np.multiply(a, self._gain, out=a)
-        return a
+            # the mean primary over the field, from every 4th pixel (a uniform level)
+            mean_t = float(cv2.mean(a[::4, ::4], mask=self._inside_u8[::4, ::4])[0])
+            cv2.add(a, self.params.scatter_fraction * mean_t, dst=a)
+        return cv2.multiply(a, self._gain, dst=a)
 
     def _check_index(self, k) -> int:
         if isinstance(k, bool) or not isinstance(k, numbers.Integral):
@@ -817,36 +811,44 @@ class Renderer:
                     lam.shape, dtype=np.float32))
         else:
             cv2.setRNGSeed(int(self._noise_seeds[k]))
-            cv2.randn(self._z, 0.0, 1.0)
-            low = np.flatnonzero(lam.ravel() < _GAUSS_MIN_PHOTONS)
-            low = low[self._inside_flat[low]]  # outside the field is overwritten anyway
-            low_lam = lam.ravel()[low]
-            sd = lam + np.float32(p.electronic_noise ** 2)
+            z = self._z
+            cv2.randn(z, 0.0, 1.0)
+            lam_min = cv2.minMaxLoc(lam, mask=self._inside_u8)[0]
+            low = None
+            if lam_min < _GAUSS_MIN_PHOTONS:
+                low = np.flatnonzero(lam.ravel() < _GAUSS_MIN_PHOTONS)
+                low = low[self._inside_flat[low]]  # outside the field is overwritten anyway
+                low_lam = lam.ravel()[low]
+            sd = cv2.add(lam, p.electronic_noise ** 2)
             cv2.sqrt(sd, sd)
-            counts = lam
-            counts += sd * self._z
-            if low.size:
+            counts = cv2.add(lam, cv2.multiply(sd, z, dst=sd), dst=lam)
+            if low is not None and low.size:
                 # Exact Poisson where the Gaussian approximation is poor (few photons).
                 rng = np.random.default_rng(int(self._noise_seeds[k]))
-                z = self._z.ravel()[low]
-                counts.ravel()[low] = rng.poisson(low_lam) + np.float32(p.electronic_noise) * z
-        full = np.float32(p.full_scale)
+                counts.ravel()[low] = (rng.poisson(low_lam)
+                                       + np.float32(p.electronic_noise) * z.ravel()[low])
+        full = float(p.full_scale)
+        depth = cv2.CV_8U if p.dtype == np.uint8 else cv2.CV_16U
+        # pixel = offset + scale · x with x the count (linear) or ln(I0 / count) (log); one
+        # OpenCV pass computes, rounds and saturates below 0 (and above 255 for 8 bits).
+        inverted = (p.polarity == "bright") == (p.response == "linear")
+        offset = full if inverted else 0.0
         if p.response == "linear":
-            val = counts * np.float32(p.digital_per_photon)
-            if p.polarity == "bright":
-                np.subtract(full, val, out=val)
+            scale = -p.digital_per_photon if inverted else p.digital_per_photon
+            val = cv2.addWeighted(counts, scale, counts, 0.0, offset, dtype=depth)
         else:
-            np.maximum(counts, np.float32(1e-3), out=counts)
+            cv2.max(counts, 1e-3, dst=counts)
             cv2.log(counts, counts)
-            val = cv2.subtract(self._log_gain, counts)
-            val *= np.float32(p.full_scale / p.log_range)
-            if p.polarity == "dark":
-                np.subtract(full, val, out=val)
+            scale = full / p.log_range
+            if inverted:
+                scale = -scale
+            # scale · (ln I0 − ln count) + offset
+            val = cv2.addWeighted(self._log_gain, scale, counts, -scale, offset, dtype=depth)
+        if depth == cv2.CV_16U and p.bit_depth < 16:
+            cv2.min(val, full, dst=val)
         if self._outside.size:
-            val.ravel()[self._outside] = np.float32(p.outside_level * p.full_scale)
-        val += np.float32(0.5)
-        np.clip(val, 0.0, full + np.float32(0.49), out=val)
-        return val.astype(p.dtype)
+            val.ravel()[self._outside] = int(round(p.outside_level * full))
+        return val
 
 
 def render_frames(geometry: XrayGeometry, scene, params: ImagingParams | None = None,

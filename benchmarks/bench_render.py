@@ -1,0 +1,76 @@
+"""Rendering speed of the radiograph simulator: ms per 1000 × 1000 frame.
+
+Scene: the knee flexion sequence (2 bodies × 8 one-millimetre beads, 1000 × 1000 pixels of
+0.2 mm). Every configuration renders the same frames in this process; the table prints
+ms/frame, frames/s and the ratio to the baseline, the noise draw alone (one standard-normal
+1000 × 1000 float32 frame, the floor of any renderer with per-pixel noise).
+
+    python benchmarks/bench_render.py [--frames 60] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+import cv2
+import numpy as np
+
+from diffpose.simulate import knee_flexion_sequence
+
+try:  # public names once the package re-exports them
+    from diffpose.simulate import ImagingParams, Renderer
+except ImportError:  # pragma: no cover - until simulate/__init__.py exports them
+    from diffpose.simulate._radiograph import ImagingParams, Renderer
+
+
+def per_frame_ms(fn, frames: int, repeats: int) -> float:
+    fn(0)  # warm caches (distortion maps, kernels)
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for k in range(frames):
+            fn(k)
+        best = min(best, (time.perf_counter() - t0) / frames)
+    return 1e3 * best
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    seq = knee_flexion_sequence(cycles=1)
+    frames = min(args.frames, seq.num_frames)
+
+    z = np.empty((1000, 1000), np.float32)
+    baseline = per_frame_ms(lambda k: cv2.randn(z, 0.0, 1.0), frames, args.repeats)
+
+    fp = ImagingParams.flat_panel()
+    configs = {
+        "flat panel (default: anatomy, blur 3 ms, log, 12 bit)": fp,
+        "flat panel, 8 bit": dataclasses.replace(fp, bit_depth=8),
+        "flat panel, no motion blur": dataclasses.replace(fp, exposure_s=0.0),
+        "flat background, linear, no blur": dataclasses.replace(
+            fp, background="flat", exposure_s=0.0, response="linear"),
+        "intensifier (distortion, field, vignetting)": ImagingParams.image_intensifier(
+            (1000, 1000)),
+        "flat panel, exact Poisson": dataclasses.replace(fp, exact_poisson=True),
+    }
+    print(f"knee scene: {frames} frames of 1000 x 1000, 2 x 8 beads; cv2.getNumThreads() = "
+          f"{cv2.getNumThreads()}")
+    print(f"baseline (one N(0,1) noise frame): {baseline:.2f} ms")
+    print(f"{'configuration':55s} {'ms/frame':>9s} {'frames/s':>9s} {'x baseline':>11s}")
+    for name, params in configs.items():
+        r = Renderer(seq.geometry, seq, params, seed=0)
+        ms = per_frame_ms(r.frame, frames, args.repeats)
+        print(f"{name:55s} {ms:9.2f} {1e3 / ms:9.1f} {ms / baseline:11.2f}")
+        t0 = time.perf_counter()
+        Renderer(seq.geometry, seq, params, seed=1)
+        print(f"{'  (set-up of a new sequence, once)':55s} "
+              f"{1e3 * (time.perf_counter() - t0):9.0f} ms")
+
+
+if __name__ == "__main__":
+    main()
