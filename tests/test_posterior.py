@@ -16,6 +16,7 @@ from diffpose.analysis._posterior import (  # noqa: E402
     PosePrior,
     Posterior,
     ShortChainWarning,
+    check_laplace,
     sample_posterior,
 )
 
@@ -195,3 +196,16 @@ def test_corner_plot(scene, post):
         corner_plot(np.zeros(5))
     with pytest.raises(ValueError, match="labels"):
         corner_plot(post.samples, labels=("a",))
+
+
+def test_check_laplace_on_chosen_frames(scene):
+    body, geometry, truth, _ = scene
+    rng = np.random.default_rng(11)
+    clean = np.asarray(dp.project(geometry, truth.apply(body.markers_mm)))
+    pixels = clean[None] + rng.normal(0, SIGMA, (3,) + clean.shape)
+    fit = dp.solve_sequence(body, pixels, geometry, sigma_px=SIGMA)
+    ratios = check_laplace(fit, body, pixels, geometry, [0, 2], nsteps=1000)
+    assert ratios.shape == (2, 6)
+    np.testing.assert_allclose(ratios, 1.0, atol=0.15)
+    with pytest.raises(ValueError, match="frames must be indices"):
+        check_laplace(fit, body, pixels, geometry, [5])

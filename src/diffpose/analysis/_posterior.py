@@ -671,3 +671,34 @@ def sample_posterior(body: RigidBody, pixels, geometry: XrayGeometry, *, sigma_p
         num_steps=nsteps, num_walkers=nwalkers, reliable=reliable,
         calibration_names=tuple(BASE_NAMES[i] for i in index), setup_s=float(t_setup),
         sampling_s=float(t_sampling))
+
+
+def check_laplace(fit: PoseFit, body: RigidBody, pixels, geometry: XrayGeometry, frames, *,
+                  mask=None, **kwargs) -> np.ndarray:
+    """emcee's check of a sequence's Laplace covariances on chosen frames.
+
+    For each frame index in `frames`, samples the frame's posterior (`sample_posterior` with
+    the fit's `sigma_px`, and `kwargs`) and returns the ratio of the posterior SD to the
+    `PoseFit.covariance` SD per DOF on the detector axes, `(len(frames), 6)` in
+    `DETECTOR_DOF_NAMES` order (rot_u, rot_v, rot_out, t_u, t_v, t_out). Ratios near 1 mean
+    that the Laplace covariance describes the posterior; frames flagged `NONLINEAR` by
+    `check_linearisation` are the ones worth checking. `pixels (T, n, 2)` and `mask (T, n)`
+    are those the fit was made from.
+    """
+    if not isinstance(fit, PoseFit) or len(fit.pose.batch_shape) != 1:
+        raise TypeError("check_laplace: fit must be a PoseFit over frames (batch shape (T,)).")
+    px = np.asarray(pixels, np.float64)
+    num = fit.pose.batch_shape[0]
+    if px.shape[:1] != (num,):
+        raise ValueError(f"check_laplace: pixels must have {num} frames; got {px.shape}.")
+    idx = [int(t) for t in np.atleast_1d(frames)]
+    if not idx or any(t < -num or t >= num for t in idx):
+        raise ValueError(f"check_laplace: frames must be indices into {num} frames.")
+    out = np.full((len(idx), 6), np.nan)
+    for k, t in enumerate(idx):
+        m = None if mask is None else np.asarray(mask)[t]
+        post = sample_posterior(body, px[t], geometry, sigma_px=float(fit.sigma_px), mask=m,
+                                init=fit.pose[t], **kwargs)
+        lap = np.sqrt(np.diag(np.asarray(to_detector_frame(fit.covariance[t], geometry))))
+        out[k] = np.sqrt(np.diag(post.covariance_detector(geometry))) / lap
+    return out
