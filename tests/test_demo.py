@@ -22,14 +22,22 @@ def demo_run(tmp_path_factory):
     return out, demo.run_demo(out, cycles=1, verbose=False)
 
 
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(line for line in f if not line.startswith("#")))
+
+
 def test_demo_writes_outputs(demo_run):
     out, summary = demo_run
     assert summary["num_frames"] == 56
-    with open(out / "kinematics.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
+    for name in ("knee_cine.dcm", "calibration.json", "femur.csv", "tibia.csv", "initial.csv",
+                 "poses.csv", "kinematics.csv", "kinematics.png"):
+        assert (out / name).exists(), name
+    rows = _rows(out / "kinematics.csv")
     assert len(rows) == 56
     for col in ("time_s", "flexion_deg", "abduction_deg", "rotation_deg", "tx_mm", "ty_mm",
-                "tz_mm", "true_flexion_deg", "true_tz_mm", "tibia_status", "femur_status"):
+                "tz_mm", "true_flexion_deg", "true_tz_mm", "valid", "tibia_status",
+                "femur_status"):
         assert col in rows[0]
     assert {r["femur_status"] for r in rows} == {"OK"}
     assert float(rows[-1]["time_s"]) == pytest.approx(55 / 30)
@@ -37,23 +45,34 @@ def test_demo_writes_outputs(demo_run):
     assert true_flex.max() == pytest.approx(55.0, abs=0.5)
     png = (out / "kinematics.png").read_bytes()
     assert png.startswith(PNG_SIGNATURE) and len(png) > 10_000
+    overlays = sorted((out / "overlays").glob("frame_*.png"))
+    assert len(overlays) >= 3 and overlays[0].read_bytes().startswith(PNG_SIGNATURE)
+    poses = _rows(out / "poses.csv")
+    assert len(poses) == 2 * 56 and {p["body"] for p in poses} == {"femur", "tibia"}
+    # the DICOM file carries the geometry and timing that the pipeline read back
+    rad = dp.io.read_radiographs(out / "knee_cine.dcm")
+    assert len(rad) == 56 and rad.geometry_hints.sid_mm == pytest.approx(1100.0)
+    assert rad.pixel_spacing_mm == pytest.approx((0.2, 0.2))
 
 
 def test_demo_accuracy(demo_run):
     _, s = demo_run
-    assert s["frames_excluded"] == 0 and s["frames_used"] == 56
+    assert s["frames_used"] >= 54
+    assert min(s["tracked_fraction"].values()) >= 0.99
+    assert max(s["centroid_rms_px"].values()) < 0.1
     assert s["rms_error"]["flexion_deg"] < 0.2
     assert s["rms_error"]["abduction_deg"] < 0.5
     assert s["rms_error"]["rotation_deg"] < 0.5
     for name in ("femur", "tibia"):
         b = s["bodies"][name]
-        assert b["status_counts"] == {"OK": 56}
-        assert b["sigma_px_estimated"] == pytest.approx(0.1, rel=0.2)
+        assert b["status_counts"].get("OK", 0) >= 54
+        assert 0.03 < b["sigma_px_estimated"] < 0.15
         # single-plane RSA: out-of-plane is by far the worst direction
         assert b["translation_rms_mm"]["out"] > 5 * b["translation_rms_mm"]["u"]
-        # the predicted SD is calibrated (56 frames: the measured SD is good to ~10 %)
-        assert 0.7 < b["translation_rms_mm"]["out"] / b["predicted_sd_mm"]["out"] < 1.4
+        # the predicted SD is the right size (the anatomy's fixed centroid bias adds to it)
+        assert 0.5 < b["translation_rms_mm"]["out"] / b["predicted_sd_mm"]["out"] < 2.5
     assert "flexion" in s["report"] and "out-of-plane" in s["report"]
+    assert "tracked" in s["report"]
 
 
 def test_summary_excludes_bad_frames():
@@ -78,7 +97,7 @@ def test_summary_excludes_bad_frames():
 
 
 def test_cli_demo(tmp_path, capsys):
-    assert cli.main(["demo", "--out", str(tmp_path), "--cycles", "1"]) == 0
+    assert cli.main(["demo", "--out", str(tmp_path), "--cycles", "0.3"]) == 0
     out = capsys.readouterr().out
     assert "RMS error" in out and "out-of-plane" in out
     assert (tmp_path / "kinematics.csv").exists() and (tmp_path / "kinematics.png").exists()

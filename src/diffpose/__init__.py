@@ -4,6 +4,8 @@ Importing diffpose enables float64 in JAX (see `diffpose._config`).
 """
 
 from . import _config  # noqa: F401  (enables float64 before any array is made)
+from . import io as io
+from . import pipeline as pipeline
 from . import simulate as simulate
 from ._cache import enable_compilation_cache as enable_compilation_cache
 from .analysis import cardan_angles as cardan_angles
@@ -34,6 +36,14 @@ from .estimate import solve_sequence as solve_sequence
 from .estimate import solve_smoothed as solve_smoothed
 from .estimate import status_messages as status_messages
 from .estimate import to_detector_frame as to_detector_frame
+from .images import DetectionParams as DetectionParams
+from .images import Detections as Detections
+from .images import Track as Track
+from .images import TrackingParams as TrackingParams
+from .images import TrackStatus as TrackStatus
+from .images import detect_blobs as detect_blobs
+from .images import detect_markers as detect_markers
+from .images import track as track
 from .geometry import CoplanarMarkersWarning as CoplanarMarkersWarning
 from .geometry import Pose as Pose
 from .geometry import RigidBody as RigidBody

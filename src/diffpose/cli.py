@@ -2,13 +2,16 @@
 
 Subcommands:
 
-- `diffpose demo [--out DIR] [--cycles N] [--seed S] [--sigma PX]`: the built-in knee
-  demonstration (`diffpose.demo.run_demo`), writing `kinematics.csv` and `kinematics.png`.
+- `diffpose demo [--out DIR] [--cycles N] [--seed S] [--dose PHOTONS]`: the built-in knee
+  demonstration (`diffpose.demo.run_demo`): simulated DICOM cine → tracking → kinematics.
 - `diffpose calibrate --cage CAGE.csv --pixels PIXELS.csv --out CAL.json [--pixel-spacing DU [DV]]
   [--shape ROWS COLS] [--mayacam CAM.txt] [--dlt DLT.csv [--dlt-origin ORIGIN]]
   [--reject-outliers] [--free-aspect]`: cage calibration from bead positions and their measured
   pixels (`diffpose.calibrate.calibrate_cage`); prints the report and writes the JSON
   calibration, optionally a MayaCam 2.0 file and the 11 DLT coefficients.
+- `diffpose track FRAMES --body BODY.csv [--body ...] --calibration CAL.json --initial
+  INITIAL.csv --out DIR [--polarity bright|dark] [--fps F] [--moving A --reference B]`:
+  the tracking loop over a radiograph sequence (`diffpose.pipeline.run_track`).
 - `diffpose --version`.
 
 Exit codes: 0 success, 1 an error in the inputs (the message names the file and line), 2 a usage
@@ -61,19 +64,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser(
         "demo",
-        help="simulate a knee flexion sequence, track femur and tibia, report the kinematics",
-        description="Simulate a medial-lateral single-plane knee flexion sequence (0-55-0 deg "
-        "at 60 deg/s, 30 fps), solve both bones' poses, and compare the femur-relative-to-"
-        "tibia kinematics with the truth. Writes kinematics.csv and kinematics.png.",
+        help="simulate a knee radiograph cine, track femur and tibia from the DICOM file, "
+        "report the kinematics",
+        description="The whole pipeline on built-in data: render a medial-lateral single-"
+        "plane knee flexion cine (0-55-0 deg at 60 deg/s, 30 fps, flat panel), write it as a "
+        "compressed multi-frame DICOM with a calibration, body and first-frame CSV files, read "
+        "them back, track both bones and compare the femur-relative-to-tibia kinematics with "
+        "the truth. Writes the inputs and poses.csv, kinematics.csv, kinematics.png and "
+        "overlays/*.png.",
     )
     demo.add_argument("--out", default="diffpose_demo", metavar="DIR",
                       help="output folder (default: ./diffpose_demo)")
     demo.add_argument("--cycles", type=_positive_float, default=3.0, metavar="N",
                       help="number of flexion-extension cycles (default: 3)")
     demo.add_argument("--seed", type=int, default=0, metavar="S",
-                      help="seed of the centroid noise (default: 0)")
-    demo.add_argument("--sigma", type=_nonnegative_float, default=0.1, metavar="PX",
-                      help="centroid noise standard deviation, pixels (default: 0.1)")
+                      help="seed of the anatomy texture and image noise (default: 0)")
+    demo.add_argument("--dose", type=_positive_float, default=16000.0, metavar="PHOTONS",
+                      help="photons per pixel of the unattenuated beam (default: 16000)")
     demo.set_defaults(func=_run_demo)
 
     cal = sub.add_parser(
@@ -112,6 +119,43 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--free-aspect", action="store_true",
                      help="also estimate the pixel aspect (dv, with du fixed)")
     cal.set_defaults(func=_run_calibrate)
+
+    trk = sub.add_parser(
+        "track",
+        help="track bead-marked bodies through a radiograph sequence; write poses, "
+        "kinematics, plots and overlays",
+        description="The tracking loop of thesis Fig. 2-3 over a DICOM cine (single or multi-"
+        "frame, compressed or not), a folder of DICOM/PNG/TIFF files or a glob. BODY.csv: "
+        "bead centres x_mm,y_mm,z_mm (optional radius_mm) in the body's frame; the body is "
+        "named after the file. INITIAL.csv: body,marker,u_px,v_px, the first-frame bead "
+        "positions (marker = 0-based row in the body file; u = column, v = row, top-left "
+        "pixel centre at (0, 0)). Writes poses.csv, kinematics.csv and kinematics.png (the "
+        "first body relative to the second, or --moving/--reference) and overlays/*.png.",
+    )
+    trk.add_argument("frames", metavar="FRAMES",
+                     help="DICOM file, folder of DICOM/PNG/TIFF files, or a glob pattern")
+    trk.add_argument("--body", action="append", required=True, metavar="BODY.csv",
+                     help="a rigid-body file (repeat for several bodies)")
+    trk.add_argument("--calibration", required=True, metavar="CAL.json",
+                     help="calibration or geometry JSON (diffpose calibrate)")
+    trk.add_argument("--initial", required=True, metavar="INITIAL.csv",
+                     help="first-frame bead positions: body,marker,u_px,v_px")
+    trk.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    trk.add_argument("--polarity", choices=("bright", "dark"), default="bright",
+                     help="beads brighter (flat panel, default) or darker (raw intensifier) "
+                     "than their surroundings")
+    trk.add_argument("--fps", type=_positive_float, default=None,
+                     help="frame rate, when the file has no frame timing")
+    trk.add_argument("--sigma", type=_positive_float, default=None, metavar="PX",
+                     help="centroid noise for the covariances (default: estimated)")
+    trk.add_argument("--moving", default=None, help="body whose motion is reported")
+    trk.add_argument("--reference", default=None, help="body it is reported relative to")
+    trk.add_argument("--cardan", default="xyz",
+                     choices=("xyz", "xzy", "yxz", "yzx", "zxy", "zyx"),
+                     help="Cardan sequence of the kinematics (default: xyz)")
+    trk.add_argument("--overlays", type=int, default=6, metavar="N",
+                     help="number of quality-control overlay images (default: 6)")
+    trk.set_defaults(func=_run_track)
     return parser
 
 
@@ -253,10 +297,37 @@ def _run_calibrate(args) -> int:
     return 0
 
 
+def _run_track(args) -> int:
+    import numpy as np
+
+    from .pipeline import run_track
+
+    if (args.moving is None) != (args.reference is None):
+        raise ValueError("give both --moving and --reference, or neither.")
+    s = run_track(args.frames, args.body, args.calibration, args.initial, args.out,
+                  polarity=args.polarity, fps=args.fps, sigma_px=args.sigma, moving=args.moving,
+                  reference=args.reference, sequence=args.cardan, overlays=max(args.overlays, 0),
+                  progress=None)
+    tr = s["track"]
+    print(s["radiographs"])
+    print(tr.summary())
+    if "dofs" in s:
+        print(f"kinematics: {s['moving']} relative to {s['reference']}, "
+              f"{int(np.sum(s['valid']))} of {tr.num_frames} frames valid")
+    for key, path in s["paths"].items():
+        if key != "overlays":
+            print(f"wrote {path}")
+    if s["paths"]["overlays"]:
+        print(f"wrote {len(s['paths']['overlays'])} overlay image(s) in "
+              f"{os.path.dirname(s['paths']['overlays'][0])}")
+    return 0
+
+
 def _run_demo(args) -> int:
     from .demo import run_demo
 
-    run_demo(args.out, cycles=args.cycles, seed=args.seed, sigma_px=args.sigma, verbose=True)
+    run_demo(args.out, cycles=args.cycles, seed=args.seed, photons_per_pixel=args.dose,
+             verbose=True)
     return 0
 
 

@@ -1,22 +1,31 @@
-"""The built-in demonstration: knee kinematics from a simulated single-plane sequence.
+"""The built-in demonstration: knee kinematics from a simulated single-plane radiograph cine.
 
-`run_demo` simulates a medial-lateral knee flexion sequence (`diffpose.simulate`), solves the
-femur and the tibia over the whole sequence with one `solve_sequence` call each, computes the
-femur-relative-to-tibia kinematics (`relative_pose`, `cardan_angles(…, "xyz")`), compares them
-with the truth and writes `kinematics.csv` and `kinematics.png`. This is what `diffpose demo`
-runs.
+`run_demo` runs the whole pipeline of thesis Fig. 2-3 on built-in data:
+
+1. simulate a medial-lateral knee flexion sequence (`diffpose.simulate`: femur and tibia with
+   8 × 1 mm tantalum beads each, 0–55° at 60°/s, 30 fps) and render it as radiographs (flat
+   panel, partial-volume beads on moving anatomy, quantum and electronic noise, motion blur,
+   and a dense ball that hides one femur bead for a few frames);
+2. write the cine as a compressed multi-frame DICOM file with its geometry and timing tags,
+   the geometry as a calibration JSON, the bodies and the first-frame bead positions (what a
+   user would click, to the nearest pixel) as CSV;
+3. read everything back from the files and track both bones (`diffpose.pipeline.run_track`:
+   bead detection, prediction, registration, failure tests, recovery, final solve);
+4. report the femur-relative-to-tibia kinematics and each bone's translation error split
+   into in-plane u, v and out-of-plane, against the truth and the predicted SDs.
+
+This is what `diffpose demo` runs.
 """
 
 from __future__ import annotations
 
-import csv
 import os
 
 import numpy as np
 
 from . import analysis, estimate
 from .estimate import Status
-from .plots import plot_kinematics
+from .images import TrackStatus
 from .simulate import knee_flexion_sequence
 
 DOF_COLUMNS = ("flexion_deg", "abduction_deg", "rotation_deg", "tx_mm", "ty_mm", "tz_mm")
@@ -40,19 +49,6 @@ def _status_counts(fit) -> dict[str, int]:
 
 def _rms(x, axis=0):
     return np.sqrt(np.mean(np.square(x), axis=axis))
-
-
-def _write_csv(path, times_s, est, truth, statuses):
-    header = ["time_s", *DOF_COLUMNS, *(f"true_{c}" for c in DOF_COLUMNS),
-              *(f"{name}_status" for name in statuses)]
-    names = {name: [Status(int(c)).name for c in np.asarray(codes)]
-             for name, codes in statuses.items()}
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(header)
-        for i, t in enumerate(times_s):
-            w.writerow([f"{t:.6f}", *(f"{x:.6f}" for x in est[i]), *(f"{x:.6f}" for x in truth[i]),
-                        *(names[name][i] for name in statuses)])
 
 
 def solve_knee(seq) -> dict:
@@ -123,8 +119,19 @@ def summarize(seq, fits) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray]:
 def _format_report(summary, fits) -> str:
     lines = []
     n, used = summary["num_frames"], summary["frames_used"]
-    lines.append(f"diffpose demo: simulated knee flexion, {n} frames at {summary['fps']:g} fps, "
-                 f"centroid noise sigma = {summary['sigma_px']:g} px")
+    if "tracked_fraction" in summary:
+        lines.append(f"diffpose demo: simulated knee flexion cine, {n} frames at "
+                     f"{summary['fps']:g} fps, {summary['photons_per_pixel']:g} photons/pixel, "
+                     f"read from {os.path.basename(summary['paths']['dicom'])} and tracked in "
+                     f"{summary['track_seconds']:.1f} s (including compilation)")
+        for name in _ORDER:
+            counts = ", ".join(f"{k} {v}" for k, v in summary["track_status"][name].items())
+            lines.append(f"  {name}: {100 * summary['tracked_fraction'][name]:.1f}% of frames "
+                         f"tracked ({counts}); centroid error vs truth "
+                         f"{summary['centroid_rms_px'][name]:.3f} px RMS")
+    else:
+        lines.append(f"diffpose demo: simulated knee flexion, {n} frames at "
+                     f"{summary['fps']:g} fps, centroid noise sigma = {summary['sigma_px']:g} px")
     lines.append(f"femur relative to tibia (Cardan xyz), {used} of {n} frames used "
                  f"({summary['frames_excluded']} excluded: a body's status is not OK)")
     lines.append(f"  {'DOF':<22}{'RMS error':>12}{'bias':>12}")
@@ -146,54 +153,102 @@ def _format_report(summary, fits) -> str:
         lines.append(f"  out-of-plane: mean predicted SD {b['predicted_sd_mm']['out']:.4f} mm vs "
                      f"measured {b['translation_sd_mm']['out']:.4f} mm (SD), "
                      f"{b['translation_rms_mm']['out']:.4f} mm (RMS)")
-    if "csv" in summary:
+    if "paths" in summary:
         lines.append("")
-        lines.append(f"wrote {summary['csv']}")
-        lines.append(f"wrote {summary['png']}")
+        for key in ("dicom", "calibration", "initial", "poses", "kinematics", "kinematics_png"):
+            lines.append(f"wrote {summary['paths'][key]}")
+        if summary["paths"]["overlays"]:
+            lines.append(f"wrote {len(summary['paths']['overlays'])} detection overlays in "
+                         f"{os.path.dirname(summary['paths']['overlays'][0])}")
     return "\n".join(lines)
 
 
-def run_demo(out_dir="diffpose_demo", *, cycles: float = 3, fps: float = 30.0,
-             sigma_px: float = 0.1, seed: int = 0, max_flexion_deg: float = 55.0,
-             speed_deg_s: float = 60.0, verbose: bool = True) -> dict:
-    """Simulate a knee flexion sequence, track both bones and report the kinematic errors.
+def _centroid_rms(tr, cine) -> dict:
+    """RMS distance (px) of the accepted centroids to the true bead centres, per body."""
+    out = {}
+    for name in tr.names:
+        t = cine.truth[name]
+        ok = t.visible & ~t.overlapped
+        d = np.where(ok[..., None], tr.centroids_px[name] - t.centres_px, np.nan)
+        out[name] = float(np.sqrt(np.nanmean(d**2)))
+    return out
 
-    1. `knee_flexion_sequence(fps, cycles, max_flexion_deg, speed_deg_s, sigma_px, seed)`:
-       a medial-lateral single-plane view (SID 1100 mm, 0.2 mm pixels, 1000 × 1000).
-    2. One `solve_sequence` call per body over all frames (the noise level is estimated from
-       the residuals, as it would be for real data).
-    3. Femur relative to tibia: `relative_pose(tibia, femur)`, `cardan_angles(…, "xyz")`
-       (flexion, ab/adduction, int/ext rotation; reported in degrees) and its translation (mm).
-    4. Statistics over frames where both bodies have status `OK` (the others are counted and
-       excluded): per-DOF RMS error and bias; per body, the translation error (fit − truth,
-       world frame, rotated onto the detector axes by `geometry.detector_frame()`) split into
-       in-plane u, in-plane v and out-of-plane, next to the mean predicted SD
-       `PoseFit.std_detector(geometry)`.
 
-    Writes `out_dir/kinematics.csv` (time, the six estimated and true DOFs, both bodies'
-    per-frame status names) and `out_dir/kinematics.png`. Prints the report when `verbose`.
+def run_demo(out_dir="diffpose_demo", *, cycles: float = 3, fps: float = 30.0, seed: int = 0,
+             max_flexion_deg: float = 55.0, speed_deg_s: float = 60.0,
+             photons_per_pixel: float = 16000.0, transfer_syntax: str = "rle",
+             occlusion: bool = True, verbose: bool = True) -> dict:
+    """Simulate a knee cine, write it to files, track both bones from the files, and report.
+
+    The rendered frames use `ImagingParams.flat_panel(photons_per_pixel=...)` (12 bit,
+    SID 1100 mm, 0.2 mm pixels, 1000 × 1000). `transfer_syntax` is that of the DICOM file
+    (`diffpose.io.write_dicom`: "explicit", "rle", "jpeg-ls-lossless", "jpeg2000-lossless",
+    ...). With `occlusion`, a steel ball hides one femur bead for about 4 frames.
+
+    Writes in `out_dir`: `knee_cine.dcm`, `calibration.json`, `femur.csv`, `tibia.csv`,
+    `initial.csv` (the inputs), and the outputs of `diffpose track`: `poses.csv`,
+    `kinematics.csv` (time, the six estimated and true DOFs, valid flag, each bone's status),
+    `kinematics.png`, `overlays/*.png`. Prints the report when `verbose`.
 
     Returns a summary dict: `num_frames`, `frames_used`, `frames_excluded`, `rms_error` and
-    `bias` keyed by the CSV column names (degrees / mm), `bodies[name]` with `status_counts`,
-    `frames_used`, `sigma_px_estimated`, `translation_rms_mm`, `translation_bias_mm`,
-    `translation_sd_mm` and `predicted_sd_mm` (each keyed `u`, `v`, `out`), the paths `csv`
-    and `png`, and the printed `report`.
+    `bias` keyed by `DOF_COLUMNS` (degrees / mm), `bodies[name]` (status counts,
+    `sigma_px_estimated`, `translation_rms_mm`, `translation_bias_mm`, `translation_sd_mm`,
+    `predicted_sd_mm` keyed `u`, `v`, `out`), `tracked_fraction`, `centroid_rms_px`,
+    `track_seconds`, the output `paths` (with `csv` and `png`) and the printed `report`.
     """
-    seq = knee_flexion_sequence(fps=fps, cycles=cycles, max_flexion_deg=max_flexion_deg,
-                                speed_deg_s=speed_deg_s, sigma_px=sigma_px, seed=seed)
-    fits = solve_knee(seq)
-    summary, est, truth, used = summarize(seq, fits)
+    import time
+
+    from .calibrate import save_calibration
+    from .io import write_dicom
+    from .io._tables import write_body_csv, write_initial_csv
+    from .pipeline import run_track
+    from .simulate._cine import simulate_knee_cine
+    from .simulate._radiograph import ImagingParams
 
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
-    csv_path = os.path.join(out_dir, "kinematics.csv")
-    png_path = os.path.join(out_dir, "kinematics.png")
-    _write_csv(csv_path, seq.times_s, est, truth,
-               {name: fits[name].status for name in _ORDER})
-    plot_kinematics(seq.times_s, est, truth, DOF_LABELS, png_path, degrees=True, valid=used,
-                    title="Femur relative to tibia: estimate vs truth (simulated knee)")
+    seq = knee_flexion_sequence(fps=fps, cycles=cycles, max_flexion_deg=max_flexion_deg,
+                                speed_deg_s=speed_deg_s, seed=seed)
+    cine = simulate_knee_cine(seq, ImagingParams.flat_panel(photons_per_pixel=photons_per_pixel),
+                              seed=seed, occlusion=occlusion)
+    dcm = os.path.join(out_dir, "knee_cine.dcm")
+    write_dicom(dcm, cine.frames, pixel_spacing_mm=cine.pixel_spacing_mm,
+                frame_time_s=cine.frame_time_s, sid_mm=cine.sid_mm, sod_mm=cine.sod_mm,
+                transfer_syntax=transfer_syntax)
+    cal = os.path.join(out_dir, "calibration.json")
+    save_calibration(cal, seq.geometry)
+    body_paths = [write_body_csv(os.path.join(out_dir, f"{n}.csv"), seq.bodies[n])
+                  for n in ("femur", "tibia")]
+    # the user's clicks: each bead's centre in the first frame, to the nearest pixel
+    clicks = {n: np.round(cine.truth[n].centres_px[0]) for n in ("femur", "tibia")}
+    initial = write_initial_csv(os.path.join(out_dir, "initial.csv"), clicks)
 
-    summary.update(csv=csv_path, png=png_path)
+    truth = _joint_dofs(seq.tibia_pose, seq.femur_pose)
+    t0 = time.perf_counter()
+    s = run_track(dcm, body_paths, cal, initial, out_dir, moving="femur", reference="tibia",
+                  progress=False)
+    elapsed = time.perf_counter() - t0
+    tr = s["track"]
+    from .pipeline import track_to_outputs
+
+    # rewrite the kinematics with the truth beside the estimate (same file names)
+    outs = track_to_outputs(tr, seq.geometry, s["radiographs"].frames, out_dir, moving="femur",
+                            reference="tibia", overlays=0, truth_dofs=truth,
+                            columns=DOF_COLUMNS, labels=DOF_LABELS,
+                            title="Femur relative to tibia from the simulated DICOM cine: "
+                            "estimate vs truth")
+    fits = {n: tr.fits[n] for n in _ORDER}
+    summary, est, _, used = summarize(seq, fits)
+    summary.update(
+        tracked_fraction=s["tracked_fraction"], centroid_rms_px=_centroid_rms(tr, cine),
+        track_seconds=elapsed, photons_per_pixel=photons_per_pixel,
+        track_status={n: {st.name: int(np.sum(tr.status[n] == st)) for st in TrackStatus
+                          if np.any(tr.status[n] == st)} for n in _ORDER},
+    )
+    paths = dict(s["paths"])
+    paths.update(outs["paths"], overlays=s["paths"]["overlays"], dicom=dcm, calibration=cal,
+                 initial=initial)
+    summary.update(paths=paths, csv=paths["kinematics"], png=paths["kinematics_png"])
     summary["report"] = _format_report(summary, fits)
     if verbose:
         print(summary["report"])

@@ -24,7 +24,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from ..estimate import initial_pose, solve_sequence
+from ..estimate import Status, initial_pose, solve_sequence
 from ..geometry import Pose, RigidBody, XrayGeometry
 from ._detect import DetectionParams, detect_blobs, detect_markers
 from ._step import FrameSolver
@@ -82,7 +82,9 @@ class TrackingParams:
         max_step_mm: motion bound per frame when no frame times are known (None: test off).
         widen_factor: search-window scale of the first recovery stage.
         full_frame_recovery: run the second recovery stage (full-frame detection + re-match).
-        drop_outliers: up to this many worst beads may be dropped when the fit is poor.
+        drop_outliers: up to this many worst beads may be dropped when the fit is poor: in
+            the loop when the RMS error exceeds `max_rms_px`, and in the final solve when a
+            frame fails its χ² test (status HIGH_RESIDUAL), while at least 5 beads remain.
         max_extrapolation_frames: beyond this many frames since the last tracked one, the
             prediction stops extrapolating the velocity (holds the last pose).
         gn_steps: Gauss–Newton steps of the per-frame registration.
@@ -646,7 +648,8 @@ def track(frames, bodies: Sequence[RigidBody] | Mapping[str, RigidBody], geometr
 
     Arguments:
         frames: `(T, H, W)` array, a `diffpose.io.Radiographs` (read lazily, one frame at a
-            time), or any sequence of `(H, W)` arrays.
+            time; its frame times are used when `times_s`/`fps` are not given), or any
+            sequence of `(H, W)` arrays.
         bodies: named `RigidBody` objects (a list using each body's `name`, or a dict).
         geometry: the calibrated `XrayGeometry` (ideal pinhole; see `distortion`).
         initial_px: `{name: (n, 2)}` the beads' `(u, v)` in the first frame (the thesis'
@@ -671,6 +674,12 @@ def track(frames, bodies: Sequence[RigidBody] | Mapping[str, RigidBody], geometr
                         f"{type(geometry).__name__}.")
     bodies = _check_bodies(bodies)
     initial = _check_initial(initial_px, bodies)
+    if hasattr(frames, "geometry_hints") and hasattr(frames, "frames"):  # io.Radiographs
+        if times_s is None and fps is None and frames.frame_time_s is not None:
+            t = np.asarray(frames.frame_time_s, dtype=np.float64)
+            if t.shape[0] == len(frames.frames) and np.all(np.diff(t) > 0):
+                times_s = t
+        frames = frames.frames
     try:
         num = len(frames)
     except TypeError:
@@ -719,6 +728,27 @@ def track(frames, bodies: Sequence[RigidBody] | Mapping[str, RigidBody], geometr
             qi = np.where(ok[:, None], st.quat, st.quat[k])
             ti = np.where(ok[:, None], st.trans, st.trans[k])
             fit = solve_sequence(st.body, ideal, geometry, init=Pose(qi, ti), sigma_px=sigma_px)
+            # A bead spoiled by a partial occlusion or an overlapping blob fails the final χ²
+            # test although it passed the loop's max_rms_px: drop the worst bead of such
+            # frames (while ≥ 5 remain) and solve again (same shapes: no recompilation).
+            for _ in range(params.drop_outliers):
+                high = np.asarray(fit.status) == Status.HIGH_RESIDUAL
+                nvis = np.count_nonzero(np.all(np.isfinite(ideal), axis=2), axis=1)
+                redo = high & (nvis >= 5)
+                if not np.any(redo):
+                    break
+                res = np.linalg.norm(np.nan_to_num(np.asarray(fit.residuals_px), nan=-1.0),
+                                     axis=2)
+                worst = np.argmax(res, axis=1)
+                for f in np.nonzero(redo)[0]:
+                    ideal[f, worst[f]] = np.nan
+                    st.centroids[f, worst[f]] = np.nan
+                qi = np.where(np.isfinite(np.asarray(fit.pose.quaternion_wxyz)),
+                              np.asarray(fit.pose.quaternion_wxyz), qi)
+                ti = np.where(np.isfinite(np.asarray(fit.pose.translation_mm)),
+                              np.asarray(fit.pose.translation_mm), ti)
+                fit = solve_sequence(st.body, ideal, geometry, init=Pose(qi, ti),
+                                     sigma_px=sigma_px)
             fits[st.name] = fit
             poses[st.name] = fit.pose
         else:
