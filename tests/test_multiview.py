@@ -76,9 +76,9 @@ def test_planar_zhang_start_matches_opencv_and_truth(planar_scene, planar_fit):
                                d_cv.ravel()[:4], atol=1e-5)
     assert abs(float(fit.rms_px) - rms) < 1e-6
     # against the truth: within 4 standard errors, and the focal length and k1 targets (0.5 %,
-    # 0.01), which are >= 3 and >= 2.5 standard errors wide here (20 views, 0.2 px); the principal point's
-    # standard error is ~1 px at this noise level, so "within 2 px" is a 2-sigma statement
-    # (measured rates: experiments/planar_calibration.py).
+    # 0.01), which are >= 3 and >= 2.5 standard errors wide here (20 views, 0.2 px); the
+    # principal point's standard error is ~1 px at this noise level, so "within 2 px" is a
+    # 2-sigma statement (measured rates: experiments/planar_calibration.py).
     se = fit.standard_errors
     truth = {"focal_u_px": 800.0, "focal_v_px": 805.0, "principal_point_u_px": 322.0,
              "principal_point_v_px": 236.0, "k1": -0.2, "k2": 0.05, "p1": 0.0, "p2": 0.0}

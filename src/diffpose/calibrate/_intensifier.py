@@ -236,7 +236,8 @@ def _grid(centroids, grid_mm, spacing_mm, indices):
 def fit_intensifier_distortion(centroids_px, grid_mm=None, *, spacing_mm=None, indices=None,
                                mask=None, radial_terms: int = 2, s_terms: int = 2,
                                tangential: bool = False, centre_px=None, radius_px=None,
-                               fix_centre: bool = False, reject_outliers: bool = True, max_steps: int = 200
+                               fix_centre: bool = False, reject_outliers: bool = True,
+                               max_steps: int = 200
                                ) -> IntensifierFit:
     """Fit an [`IntensifierDistortion`][diffpose.geometry.IntensifierDistortion] to a grid image.
 

@@ -244,8 +244,9 @@ def _views(targets, observations, mask):
     counts = vis.sum(axis=1)
     for i, c in enumerate(counts):
         if c < MIN_POINTS_PER_VIEW:
-            raise ValueError(f"refine_calibration: view {i} has {c} seen points; each view needs at "
-                             f"least {MIN_POINTS_PER_VIEW} to fix its target pose (drop the view).")
+            raise ValueError(f"refine_calibration: view {i} has {c} seen points; each view needs "
+                             f"at least {MIN_POINTS_PER_VIEW} to fix its target pose (drop the "
+                             "view).")
     return pts, px, vis
 
 
