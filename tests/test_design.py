@@ -271,3 +271,22 @@ def test_cli_bad_files(tmp_path, capsys):
     assert run_cli(["design", "--body", str(degenerate), "--knee-poses", "6", "--out",
                     str(tmp_path)]) == 1
     assert "degenerate start" in capsys.readouterr().err
+
+
+def test_repair_meets_the_separation_exactly_and_keeps_fixed_beads():
+    from diffpose.analysis._design import _repair
+
+    rng = np.random.default_rng(9)
+    x = rng.uniform(-2, 2, (10, 3))
+    fixed = np.zeros(10, bool)
+    fixed[3] = True
+    lo, hi = np.full(3, -10.0), np.full(3, 10.0)
+    y = _repair(x, fixed, lo, hi, 5.0)
+    d = np.linalg.norm(y[:, None] - y[None], axis=-1)[np.triu_indices(10, 1)]
+    assert d.min() >= 5.0
+    assert np.all(y >= lo) and np.all(y <= hi)
+    np.testing.assert_array_equal(y[3], x[3])
+    # Two fixed beads too close cannot be repaired.
+    fixed[4] = True
+    x[4] = x[3] + 0.1
+    assert _repair(x, fixed, lo, hi, 5.0) is None
