@@ -287,3 +287,38 @@ def test_covariance_matches_monte_carlo_spread():
     # and the estimates are unbiased to within 4 standard errors of the mean
     truth = np.array([800.0, 805.0, 322.0, 236.0, -0.2, 0.05])
     assert np.all(np.abs(est.mean(axis=0) - truth) < 4 * spread / np.sqrt(len(est)))
+
+
+def test_cage_views_from_a_cage_calibration_start():
+    """The X-ray workflow: calibrate_cage on one view starts the multi-view refinement of three
+    views of the same two-plane cage; `in_target_frame(0)` puts the result in that cage frame."""
+    from diffpose.calibrate import CalibrationCage, calibrate_cage
+
+    g = np.stack(np.meshgrid(np.arange(5), np.arange(5)), -1).reshape(-1, 2) * 20.0 - 40.0
+    c = np.stack(np.meshgrid(np.arange(3), np.arange(3)), -1).reshape(-1, 2) * 30.0 - 30.0
+    cage = CalibrationCage(np.column_stack([g, np.zeros(25)]),
+                           np.column_stack([c, np.full(9, -80.0)]))
+    truth = dp.XrayGeometry.from_sid(1000.0, 0.2, (1000, 1000), principal_point_px=(505, 497))
+    rng = np.random.default_rng(5)
+    poses = [dp.Pose.from_rotvec(rng.normal(0, 0.15, 3), np.array([0.0, 0.0, 700.0]) +
+                                 rng.uniform(-20, 20, 3)) for _ in range(3)]
+    pts = np.asarray(cage.points_mm)
+    obs = np.stack([np.asarray(dp.project(truth, p.apply(pts))) for p in poses])
+    obs = obs + rng.normal(0, 0.1, obs.shape)
+    start = calibrate_cage(cage, obs[0, :25], obs[0, 25:], pixel_spacing_mm=0.2,
+                           shape=(1000, 1000))
+    fit = refine_calibration(start.geometry, cage, obs, fixed=("aspect",))
+    se = fit.standard_errors
+    assert abs(fit.values["focal_u_px"] - 5000.0) < 4 * se["focal_u_px"]
+    assert se["focal_u_px"] < start.standard_errors[8] / 0.2  # three views beat one
+    geom0, poses0 = fit.in_target_frame(0)
+    np.testing.assert_allclose(np.asarray(poses0[0].as_matrix()), np.eye(4), atol=1e-9)
+    for i in range(3):
+        a = np.asarray(dp.project(geom0, poses0[i].apply(pts)))
+        b = np.asarray(dp.project(fit.geometry, fit.poses[i].apply(pts)))
+        np.testing.assert_allclose(a, b, atol=1e-8)
+    # geometry in the cage frame of view 0 = the truth seen from that cage frame
+    src = np.asarray(poses[0].inverse().apply(truth.source_mm))
+    assert np.linalg.norm(np.asarray(geom0.source_mm) - src) < 4 * 0.2 * se["focal_u_px"]
+    with pytest.raises(ValueError, match="view must be in 0..2"):
+        fit.in_target_frame(3)

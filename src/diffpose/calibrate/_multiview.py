@@ -130,6 +130,28 @@ class MultiViewCalibration(eqx.Module):
         u = np.asarray(self.used)
         return np.sqrt(np.sum(np.where(u, d2, 0.0), axis=1) / np.maximum(u.sum(axis=1), 1))
 
+    def in_target_frame(self, view: int) -> tuple[XrayGeometry, Pose]:
+        """The geometry and all poses re-expressed with view `view`'s target as the world frame.
+
+        E.g. a cage imaged in several views: `geometry, poses = cal.in_target_frame(0)` gives the
+        X-ray geometry in the cage frame of view 0 (where `poses[0]` is the identity), ready for
+        `solve_pose` with bodies measured in that frame. Projections are unchanged.
+        """
+        k = int(view)
+        if not 0 <= k < self.num_views:
+            raise ValueError(f"in_target_frame: view must be in 0..{self.num_views - 1}; got "
+                             f"{view!r}.")
+        inv = self.poses[k].inverse()
+        r = np.asarray(inv.rotation_matrix(), np.float64)
+        g = self.geometry
+        moved = XrayGeometry(np.asarray(inv.apply(g.source_mm)),
+                             np.asarray(inv.apply(g.detector_origin_mm)),
+                             r @ np.asarray(g.detector_u), r @ np.asarray(g.detector_v),
+                             np.asarray(g.pixel_spacing_mm), g.shape)
+        batch = Pose(jnp.broadcast_to(inv.quaternion_wxyz, (self.num_views, 4)),
+                     jnp.broadcast_to(inv.translation_mm, (self.num_views, 3)))
+        return moved, batch.compose(self.poses)
+
     def camera_matrix(self) -> np.ndarray:
         """OpenCV's `K (3,3)`: `[[fu, 0, u0], [0, fv, v0], [0, 0, 1]]`, pixels."""
         v = self.values
@@ -482,7 +504,8 @@ def refine_calibration(geometry: XrayGeometry | None, targets, observations, *, 
 
     Inputs:
 
-    - `targets`: `(n, 3)` shared by all views, `(V, n, 3)`, or a list of `(n_i, 3)`; finite.
+    - `targets`: `(n, 3)` shared by all views, `(V, n, 3)`, or a list of `(n_i, 3)`; finite. A
+      `CalibrationCage` stands for its fiducial then control beads (the cage's marker order).
     - `observations`: `(V, n, 2)` or a list of `(n_i, 2)` distorted (raw) pixels; NaN = not seen.
     - `mask`: optional `(V, n)` booleans (list of `(n_i,)` for ragged views), False = not seen.
     - `distortion`: `None`, a `BrownConrady` or an `IntensifierDistortion` (its values are the
@@ -505,6 +528,9 @@ def refine_calibration(geometry: XrayGeometry | None, targets, observations, *, 
                                                               IntensifierDistortion)):
         raise TypeError("refine_calibration: distortion must be None, a BrownConrady or an "
                         f"IntensifierDistortion; got {type(distortion).__name__}.")
+    if hasattr(targets, "fiducial_mm") and hasattr(targets, "control_mm"):  # CalibrationCage
+        targets = np.concatenate([np.asarray(targets.fiducial_mm, np.float64),
+                                  np.asarray(targets.control_mm, np.float64)])
     pts, px, vis = _views(targets, observations, mask)
     num_views = len(pts)
     planar = all(_plane(pts[i][vis[i]])[2] < PLANAR_TOLERANCE for i in range(num_views))
@@ -513,7 +539,12 @@ def refine_calibration(geometry: XrayGeometry | None, targets, observations, *, 
         if shape is None:
             raise ValueError("refine_calibration: with geometry=None pass shape=(rows, cols), the "
                              "image size (the principal point starts at its centre).")
-        shape = tuple(int(s) for s in shape)
+        try:
+            shape = tuple(int(s) for s in shape)
+        except (TypeError, ValueError):
+            shape = ()
+        if len(shape) != 2 or min(shape) <= 0:
+            raise ValueError("refine_calibration: shape must be (rows, cols) positive integers.")
         if not planar:
             raise ValueError("refine_calibration: geometry=None needs planar targets (Zhang's "
                              "homography initialisation); for a 3D target pass a starting "
