@@ -173,3 +173,33 @@ def test_opencv_coefficient_conversion_and_bad_input():
     assert ident.parameter_names == ("centre_u_px", "centre_v_px", "k1", "k2", "k3", "s1", "s2",
                                      "p1", "p2")
     np.testing.assert_allclose(np.asarray(ident.distort(jnp.array([30.0, -40.0]))), [30, -40])
+
+
+_round_trip = jax.jit(lambda m, p: m.distort(m.undistort(p)))
+
+
+@pytest.mark.parametrize("kind", ["brown", "intensifier"])
+def test_round_trip_property_over_random_models(kind):
+    """distort ∘ undistort = identity for random moderate models over the whole field."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    coef = st.floats(-1.0, 1.0)
+
+    @settings(max_examples=25, deadline=None, derandomize=True)
+    @given(coef, coef, coef, coef, coef)
+    def check(a, b, c, d, e):
+        if kind == "brown":
+            m = BrownConrady(0.25 * a, 0.05 * b, 0.01 * c, 2e-3 * d, 2e-3 * e)
+            p = jnp.asarray((_field() - C) / F)
+            tol = 1e-12
+        else:
+            m = IntensifierDistortion([500 + 20 * a, 500 + 20 * b], 500.0,
+                                      [0.08 * c, 0.01 * d], [0.04 * e, 0.01 * a],
+                                      [2e-3 * b, 2e-3 * c])
+            p = jnp.asarray(_field((1000, 1000), 25))
+            tol = 1e-9
+        np.testing.assert_allclose(np.asarray(_round_trip(m, p)), np.asarray(p), atol=tol,
+                                   rtol=0)
+
+    check()
