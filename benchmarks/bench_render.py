@@ -1,9 +1,13 @@
-"""Rendering speed of the radiograph simulator: ms per 1000 × 1000 frame.
+"""Rendering speed of the radiograph simulator (ms per 1000 × 1000 frame) and bead contrast.
 
 Scene: the knee flexion sequence (2 bodies × 8 one-millimetre beads, 1000 × 1000 pixels of
 0.2 mm). Every configuration renders the same frames in this process; the table prints
 ms/frame, frames/s and the ratio to the baseline, the noise draw alone (one standard-normal
 1000 × 1000 float32 frame, the floor of any renderer with per-pixel noise).
+
+The second table gives, per preset, each bead's contrast (|centre 3 × 3 mean − ring median|,
+pixel values), the noise SD around it (from two noise realisations of the same frame) and
+their ratio (CNR), medians over the 16 beads of frame 0.
 
     python benchmarks/bench_render.py [--frames 60] [--repeats 3]
 """
@@ -70,6 +74,44 @@ def main():
         Renderer(seq.geometry, seq, params, seed=1)
         print(f"{'  (set-up of a new sequence, once)':55s} "
               f"{1e3 * (time.perf_counter() - t0):9.0f} ms")
+    contrast_table()
+
+
+def bead_contrast(geometry, seq, params):
+    """Median (contrast, noise SD, CNR) over the knee's beads in frame 0."""
+    a = Renderer(geometry, seq, params, seed=0)
+    b = Renderer(geometry, seq, params, seed=1)
+    fa, fb = a.frame(0).astype(float), b.frame(0).astype(float)
+    out = []
+    for t in a.truth.values():
+        for (u, v), r in zip(np.rint(t.centres_px[0]).astype(int), t.radius_px[0]):
+            w = int(np.ceil(2.5 * r)) + 2
+            patch = fa[v - w:v + w + 1, u - w:u + w + 1]
+            yy, xx = np.mgrid[-w:w + 1, -w:w + 1]
+            ring = patch[np.hypot(xx, yy) > 1.8 * r]
+            contrast = abs(fa[v - 1:v + 2, u - 1:u + 2].mean() - np.median(ring))
+            d = (fa - fb)[v - w:v + w + 1, u - w:u + w + 1][np.hypot(xx, yy) > 1.8 * r]
+            sd = d.std() / np.sqrt(2.0)
+            out.append((contrast, sd, contrast / sd))
+    return np.median(np.array(out), axis=0)
+
+
+def contrast_table():
+    seq = knee_flexion_sequence(cycles=0.05)
+    ii_geom = type(seq.geometry).from_sid(1100.0, 0.4, (500, 500))
+    presets = {
+        "flat panel (12 bit, 4000 photons)": (seq.geometry, ImagingParams.flat_panel()),
+        "flat panel 8 bit": (seq.geometry, ImagingParams.flat_panel(bit_depth=8)),
+        "fluoroscopy (0.1 mAs, 130 photons, 8 bit)": (seq.geometry,
+                                                       ImagingParams.fluoroscopy()),
+        "intensifier (500 x 500 of 0.4 mm, 3.7 px beads)": (
+            ii_geom, ImagingParams.image_intensifier((500, 500))),
+    }
+    print()
+    print(f"{'preset (knee, frame 0)':50s} {'contrast':>9s} {'noise SD':>9s} {'CNR':>6s}")
+    for name, (geom, params) in presets.items():
+        c, sd, cnr = bead_contrast(geom, seq, params)
+        print(f"{name:50s} {c:9.1f} {sd:9.2f} {cnr:6.1f}")
 
 
 if __name__ == "__main__":

@@ -150,11 +150,37 @@ def test_knee_cine_occlusion():
     np.testing.assert_array_equal(np.diff(hidden), 1)  # one contiguous gap
     assert cine.truth["tibia"].visible.all()
     # The hidden bead is swamped by the dense ball: no bead peak above the shadow.
-    k = hidden[hidden.size // 2]
-    u, v = np.rint(cine.truth["femur"].centres_px[k, 2]).astype(int)
-    img = cine.frames[k].astype(float)
-    assert img[v - 1:v + 2, u - 1:u + 2].mean() - np.median(img[v - 5:v + 6, u - 5:u + 6]) < 20
+    def excess(k):
+        u, v = np.rint(cine.truth["femur"].centres_px[k, 2]).astype(int)
+        img = cine.frames[k].astype(float)
+        return img[v - 1:v + 2, u - 1:u + 2].mean() - np.median(img[v - 6:v + 7, u - 6:u + 7])
+
+    seen = excess(0)
+    assert seen > 300  # a bright bead when visible
+    assert abs(excess(hidden[hidden.size // 2])) < 0.15 * seen
     assert set(cine.bodies) == {"femur", "tibia"}
     assert cine.frame_time_s == pytest.approx(1 / 30)
     with pytest.raises(ValueError, match="bead"):
         knee_occluder(seq, bead=9)
+
+
+def test_knee_cine_intensifier_style():
+    seq = knee_flexion_sequence(cycles=0.05)
+    cine = simulate_knee_cine(seq, intensifier=True, seed=4)
+    p = cine.params
+    assert p.polarity == "dark" and p.distortion is not None and p.field_radius_px
+    assert cine.frames.shape[1:] == (500, 500) and cine.frames.max() <= 1023
+    t = cine.truth["femur"]
+    assert np.all((2 * t.radius_px >= 2.0) & (2 * t.radius_px <= 4.0))  # 2-4 px beads
+    assert t.visible[0].sum() >= 6
+    # truth = distorted projection in the new geometry
+    ideal = np.asarray(dp.project(cine.geometry, seq.femur_pose.apply(seq.femur.markers_mm)))
+    np.testing.assert_allclose(t.centres_px, p.distortion.distort(ideal), atol=1e-9)
+    img = cine.frames[0].astype(float)
+    assert img[0, 0] == 0  # outside the circular field
+    dark = []
+    for (u, v), vis in zip(np.rint(t.centres_px[0]).astype(int), t.visible[0]):
+        if vis:
+            dark.append(np.median(img[v - 5:v + 6, u - 5:u + 6]) - img[v - 1:v + 2,
+                                                                        u - 1:u + 2].mean())
+    assert np.median(dark) > 30  # dark beads

@@ -189,12 +189,12 @@ def knee_anatomy() -> dict[str, tuple[Capsule, ...]]:
     soft, cort, trab = (MU_PER_MM[k] for k in ("soft_tissue", "cortical_bone",
                                                 "trabecular_bone"))
     femur = (
-        Capsule((0.0, 0.0, -30.0), (0.0, 0.0, 400.0), 45.0, soft),
+        Capsule((0.0, 0.0, 25.0), (0.0, 0.0, 400.0), 45.0, soft),
         Capsule((0.0, 2.0, 40.0), (0.0, 6.0, 400.0), 14.0, cort, 9.5, trab, 0.35),
         Capsule((-22.0, 0.0, 0.0), (22.0, 0.0, 0.0), 23.0, cort, 21.0, trab, 0.45),
     )
     tibia = (
-        Capsule((0.0, 0.0, -20.0), (0.0, 0.0, -400.0), 42.0, soft),
+        Capsule((0.0, 0.0, -30.0), (0.0, 0.0, -400.0), 42.0, soft),
         Capsule((0.0, 0.0, -40.0), (0.0, -3.0, -400.0), 15.0, cort, 10.5, trab, 0.35),
         Capsule((0.0, -20.0, -14.0), (0.0, 18.0, -14.0), 13.0, cort, 11.5, trab, 0.45),
         Capsule((-8.0, -22.0, -35.0), (-8.0, -24.0, -400.0), 7.0, cort, 4.0, trab, 0.2),

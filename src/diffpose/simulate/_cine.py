@@ -169,7 +169,8 @@ def knee_occluder(seq: KneeSequence, bead: int = 0, num_frames: int = 4, *,
 
 def simulate_knee_cine(seq: KneeSequence | None = None, params: ImagingParams | None = None,
                        seed: int = 0, *, occlusion: bool = False, occluded_bead: int = 0,
-                       occlusion_frames: int = 4) -> SimulatedCine:
+                       occlusion_frames: int = 4, geometry: XrayGeometry | None = None,
+                       intensifier: bool = False) -> SimulatedCine:
     """Render a knee flexion sequence (default `knee_flexion_sequence()`: 30 fps, 3 cycles).
 
     `params` default to the flat panel of thesis §3.2.3 (`ImagingParams.flat_panel()`; use
@@ -177,11 +178,25 @@ def simulate_knee_cine(seq: KneeSequence | None = None, params: ImagingParams | 
     (`knee_occluder`) hides femur bead `occluded_bead` for about `occlusion_frames` frames;
     the truth flags it (`truth["femur"].visible`). Truth keys: `"femur"`, `"tibia"` (and
     `"occluder"`).
+
+    `geometry` replaces the sequence's detector (same world frame). `intensifier=True` is the
+    image-intensifier version of the same motion: a 500 × 500 detector of 0.4 mm pixels at
+    the same SID (unless `geometry` is given) and `ImagingParams.image_intensifier` (unless
+    `params` is given): dark beads of about 3.7 px diameter on textured anatomy inside a
+    circular field, with pincushion/S-distortion and vignetting.
     """
     seq = knee_flexion_sequence() if seq is None else seq
     if not isinstance(seq, KneeSequence):
         raise TypeError("simulate_knee_cine: seq must be a KneeSequence.")
-    params = _params(params, ImagingParams.flat_panel())
+    if geometry is None and intensifier:
+        geometry = XrayGeometry.from_sid(float(seq.geometry.sid_mm), 0.4, (500, 500))
+    if geometry is not None:
+        if not isinstance(geometry, XrayGeometry):
+            raise TypeError("simulate_knee_cine: geometry must be an XrayGeometry.")
+        seq = dataclasses.replace(seq, geometry=geometry)
+    default = (ImagingParams.image_intensifier(seq.geometry.shape) if intensifier
+               else ImagingParams.flat_panel())
+    params = _params(params, default)
     anatomy = knee_anatomy() if params.background == "anatomy" else {}
     scene = [SceneBody.of(seq.femur, seq.femur_pose, anatomy=anatomy.get("femur", ())),
              SceneBody.of(seq.tibia, seq.tibia_pose, anatomy=anatomy.get("tibia", ()))]

@@ -14,8 +14,8 @@ differentiated). Physics per frame, for every pixel of the detector:
 2. **Background**: `exp(−A)` with `A` the anatomy-like attenuation of `_anatomy` (a static
    texture plus bone/soft-tissue capsules that move with the bodies).
 3. **Detector**: Gaussian PSF (`psf_sigma_px`, applied to the beads' ray samples before the
-   pixels integrate them; the background is smooth), uniform scatter / veiling glare (a fraction
-   of the mean primary), vignetting `1 − vignetting · (ρ/ρ_field)²`, circular field (outside:
+   pixels integrate them; the background is smooth), scatter / veiling glare (a fraction of
+   the primary blurred over ~17 mm), vignetting `1 − vignetting · (ρ/ρ_field)²`, circular field (outside:
    a constant level), optional image-intensifier distortion (`IntensifierDistortion`).
 4. **Noise**: quantum noise with variance equal to the expected photon count (Poisson; drawn as
    a Gaussian with the Poisson variance where a pixel expects ≥ 30 photons, unless
@@ -112,8 +112,9 @@ class ImagingParams:
             (static texture only) or `"flat"` (no background attenuation).
         background_strength: mean attenuation of the static soft-tissue-like part.
         texture_sd: SD of the fine static texture (attenuation units).
-        scatter_fraction: uniform scatter / veiling glare, as a fraction of the mean primary
-            intensity in the field (lowers bead contrast).
+        scatter_fraction: scatter / veiling glare as a fraction of the local primary
+            intensity (the primary blurred by a ~17 mm Gaussian; a scatter-to-primary ratio;
+            lowers bead contrast).
         vignetting: relative intensity loss at the field radius (0: none; intensifiers ~0.3).
         field_radius_px: radius of a circular field of view (intensifier), pixels; `None`:
             the whole rectangular detector.
@@ -225,10 +226,13 @@ class ImagingParams:
     def image_intensifier(cls, shape, **overrides) -> "ImagingParams":
         """An image-intensifier frame (thesis §1.3.1, §2.2.5): dark beads, 10 bits, a circular
         field inscribed in `shape`, 30 % vignetting, 4 % pincushion + 0.01 rad S-distortion,
-        strong veiling glare (lower bead contrast), a wider PSF and more texture."""
+        strong veiling glare (lower bead contrast), a wider PSF and more texture. The camera's
+        automatic brightness control is modelled by the log response (air white, anatomy
+        grey, beads dark)."""
         rows, cols = (int(s) for s in shape)
-        base = cls(polarity="dark", response="linear", bit_depth=10, photons_per_pixel=1500.0,
-                   electronic_noise=4.0, psf_sigma_px=0.9, scatter_fraction=0.35,
+        base = cls(polarity="dark", response="log", log_range=6.0, bit_depth=10,
+                   photons_per_pixel=1500.0,
+                   electronic_noise=4.0, psf_sigma_px=0.8, scatter_fraction=0.25,
                    texture_sd=0.03, background_strength=0.6, vignetting=0.3,
                    field_radius_px=0.48 * min(rows, cols),
                    distortion=IntensifierDistortion.typical((rows, cols)))
@@ -785,10 +789,22 @@ class Renderer:
         a = self._log_transmission(k)
         cv2.exp(a, a)
         if self.params.scatter_fraction > 0:
-            # the mean primary over the field, from every 4th pixel (a uniform level)
-            mean_t = float(cv2.mean(a[::4, ::4], mask=self._inside_u8[::4, ::4])[0])
-            cv2.add(a, self.params.scatter_fraction * mean_t, dst=a)
+            cv2.add(a, self._scatter(a), dst=a)
         return cv2.multiply(a, self._gain, dst=a)
+
+    def _scatter(self, transmission: np.ndarray) -> np.ndarray:
+        """Scatter / veiling glare: `scatter_fraction` × the primary blurred by a broad
+        Gaussian (SD 1/12 of the image's smaller side, ~17 mm on a 20 cm detector), computed
+        on an 8× coarser grid."""
+        rows, cols = self.shape
+        f = 8
+        small = cv2.resize(transmission, (max(1, cols // f), max(1, rows // f)),
+                           interpolation=cv2.INTER_AREA)
+        sigma = min(rows, cols) / 12.0 / f
+        # reflect at the image edges so that the scatter level does not drop there
+        small = cv2.GaussianBlur(small, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+        big = cv2.resize(small, (cols, rows), interpolation=cv2.INTER_LINEAR)
+        return cv2.multiply(big, self.params.scatter_fraction, dst=big)
 
     def _check_index(self, k) -> int:
         if isinstance(k, bool) or not isinstance(k, numbers.Integral):
