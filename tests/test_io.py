@@ -389,8 +389,8 @@ def test_bits_stored_below_allocated_masks_high_bits(tmp_path):
 
 
 def test_signed_pixels(tmp_path):
-    signed = np.random.default_rng(3).integers(-2000, 2000, (2, 4, 5)).astype(np.int16)
-    path = write_dicom(tmp_path / "s.dcm", np.zeros((2, 4, 5), np.uint16), allow_blank=True)
+    signed = np.random.default_rng(3).integers(-2000, 2000, (2, 32, 40)).astype(np.int16)
+    path = write_dicom(tmp_path / "s.dcm", np.zeros((2, 32, 40), np.uint16), allow_blank=True)
     ds = pydicom.dcmread(path)
     ds.PixelRepresentation = 1
     ds.BitsStored, ds.HighBit = 12, 11
@@ -399,6 +399,16 @@ def test_signed_pixels(tmp_path):
     r = read_radiographs(path)
     assert r.frames.dtype == np.int16
     np.testing.assert_array_equal(np.asarray(r.frames), signed)
+    # 12-bit two's complement with the unused high bits zero (-1 stored as 0x0FFF)
+    ds.PixelData = (signed.view(np.uint16) & np.uint16(0x0FFF)).tobytes()
+    ds.save_as(path)
+    np.testing.assert_array_equal(np.asarray(read_radiographs(path).frames), signed)
+    for syntax in ("rle", "jpeg-ls-lossless"):
+        ds.compress(TRANSFER_SYNTAXES[syntax], signed, encoding_plugin="")
+        ds.save_as(tmp_path / f"s_{syntax}.dcm")
+        out = read_radiographs(tmp_path / f"s_{syntax}.dcm").frames
+        np.testing.assert_array_equal(np.asarray(out), signed)
+        ds = pydicom.dcmread(path)
 
 
 def test_rgb_and_ybr_jpeg_frames_become_grey(tmp_path):

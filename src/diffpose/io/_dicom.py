@@ -396,6 +396,7 @@ class _Pixels:
     dtype: np.dtype[Any]
     colour: bool
     mask: int | None  # AND mask for unsigned data with BitsStored < BitsAllocated
+    sign_shift: int  # signed data: BitsAllocated - BitsStored, for sign extension
     invert: bool
     max_stored: int  # for inverting unsigned data
     signed: bool
@@ -437,7 +438,10 @@ def _pixel_plan(
         notes.append(f"RescaleSlope {slope:g} and RescaleIntercept {intercept:g} applied (float32)")
     dtype = np.dtype(np.float32) if (slope, intercept) != (1.0, 0.0) else base
     mask = (1 << stored) - 1 if (not signed and stored < max(bits, 8) and bits > 1) else None
-    return _Pixels(dtype, colour, mask, do_invert, (1 << stored) - 1, signed, slope, intercept)
+    shift = max(bits, 8) - stored if signed else 0
+    return _Pixels(
+        dtype, colour, mask, shift, do_invert, (1 << stored) - 1, signed, slope, intercept
+    )
 
 
 def _postprocess(
@@ -452,6 +456,11 @@ def _postprocess(
         arr = np.array(arr, dtype=base, copy=True)
     if plan.mask is not None:
         np.bitwise_and(arr, plan.mask, out=arr)
+    if plan.sign_shift:
+        # Two's complement in BitsStored bits, whatever the unused high bits hold: shift the
+        # sign bit to the top and back (arithmetic shift). Idempotent if already extended.
+        np.left_shift(arr, plan.sign_shift, out=arr)
+        np.right_shift(arr, plan.sign_shift, out=arr)
     if plan.invert:
         arr = np.invert(arr) if plan.signed else (plan.max_stored - arr).astype(base)
     if plan.dtype != base:
