@@ -121,6 +121,20 @@ def test_worst_case_objective(knee):
     assert d.gain == pytest.approx(1 - d.sd_after_mm.max() / d.sd_before_mm.max())
 
 
+def test_reference_point(knee):
+    poses, g = knee
+    ref = np.array([0.0, 30.0, 40.0])
+    d = design_markers(planar_start(), g, poses, box_mm=BOX, min_separation_mm=5.0,
+                       sigma_px=0.1, iterations=ITER, reference_mm=ref)
+    np.testing.assert_allclose(d.reference_mm, ref)
+    np.testing.assert_allclose(d.sd_after_mm, out_of_plane_sd(d.markers_mm, poses, g, 0.1,
+                                                              reference_mm=ref))
+    np.testing.assert_allclose(d.sd_before_mm, out_of_plane_sd(
+        d.initial_markers_mm, poses, g, 0.1, reference_mm=ref))
+    assert d.gain >= 0.30
+    check_constraints(d, *BOX, 5.0)
+
+
 def test_sigma_scales_the_report_not_the_layout(knee, planar_design):
     poses, g = knee
     d = design_markers(planar_start(), g, poses, box_mm=BOX, min_separation_mm=5.0,
@@ -149,6 +163,7 @@ def test_sigma_scales_the_report_not_the_layout(knee, planar_design):
     (dict(box_mm=(np.ones(3), -np.ones(3))), "lo <= hi"),
     (dict(iterations=0), "iterations must be a positive integer"),
     (dict(penalty_weights=(10.0, 1.0)), "penalty_weights"),
+    (dict(reference_mm=np.zeros(2)), r"reference_mm must be a finite \(3,\) point"),
 ])
 def test_bad_input(knee, change, match):
     poses, g = knee
@@ -290,3 +305,25 @@ def test_repair_meets_the_separation_exactly_and_keeps_fixed_beads():
     fixed[4] = True
     x[4] = x[3] + 0.1
     assert _repair(x, fixed, lo, hi, 5.0) is None
+
+
+def test_poses_from_a_track_results_csv(tmp_path, knee):
+    from diffpose._cli_design import read_poses_csv
+
+    poses, _ = knee
+    rv, t = np.asarray(poses.rotvec), np.asarray(poses.translation_mm)
+    lines = ["frame,time_s,body,track_status,rx_rad,ry_rad,rz_rad,tx_mm,ty_mm,tz_mm"]
+    for i in range(len(rv)):
+        vals = ",".join(repr(float(v)) for v in np.r_[rv[i], t[i]])
+        lines.append(f"{i},{i / 30},femur,OK,{vals}")
+        lines.append(f"{i},{i / 30},tibia,OK,{vals}")
+    lines.append(f"{len(rv)},0.5,femur,LOST,,,,,,")  # an untracked frame
+    path = tmp_path / "track.csv"
+    path.write_text("\n".join(lines) + "\n")
+    femur = read_poses_csv(path, "femur")
+    np.testing.assert_allclose(femur.translation_mm, t)
+    np.testing.assert_allclose(femur.quaternion_wxyz, poses.quaternion_wxyz, atol=1e-12)
+    with pytest.raises(ValueError, match="several bodies"):
+        read_poses_csv(path)
+    with pytest.raises(ValueError, match="no body 'patella'"):
+        read_poses_csv(path, "patella")

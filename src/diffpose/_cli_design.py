@@ -9,10 +9,10 @@ optional; or `--random N` beads uniform in the box), the geometry (`--calibratio
 written by `diffpose calibrate`, or `--sid MM --pixel-spacing MM [MM] --shape ROWS COLS`, or by
 default the knee set-up: SID 1100 mm, 0.2 mm pixels, 1000 × 1000), the expected poses
 (`--poses POSES.csv` with columns rx_rad,ry_rad,rz_rad,tx_mm,ty_mm,tz_mm: world-from-body
-rotation vector and translation; or by default `--knee-poses K` femur poses of the simulated
-medial-lateral knee view through 0-55° of flexion), the constraints (`--box`,
-`--min-separation`, `--fixed`) and the noise (`--sigma`). Writes `markers.csv`,
-`history.csv` and `design.png` to `--out DIR`.
+rotation vector and translation, e.g. the results CSV of `diffpose track` with `--poses-body`;
+or by default `--knee-poses K` femur poses of the simulated medial-lateral knee view through
+0-55° of flexion), the constraints (`--box`, `--min-separation`, `--fixed`) and the noise
+(`--sigma`). Writes `markers.csv`, `history.csv` and `design.png` to `--out DIR`.
 """
 
 from __future__ import annotations
@@ -71,6 +71,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--poses", metavar="POSES.csv",
                    help=f"expected poses, columns {','.join(POSE_COLUMNS)} (world-from-body "
                    "rotation vector in radians and translation in mm)")
+    p.add_argument("--poses-body", metavar="NAME",
+                   help="with a `diffpose track` results CSV holding several bodies: the body "
+                   "whose poses to use")
     p.add_argument("--knee-poses", type=_int, default=12, metavar="K",
                    help="without --poses: K femur poses of the simulated medial-lateral knee "
                    "view, 0-55 deg flexion (default 12); they assume the knee set-up (source at "
@@ -157,8 +160,13 @@ def read_body_csv(path):
     return np.array(out, dtype=np.float64)
 
 
-def read_poses_csv(path):
-    """`Pose (P,)` from a CSV with columns rx_rad,ry_rad,rz_rad,tx_mm,ty_mm,tz_mm."""
+def read_poses_csv(path, body: str | None = None):
+    """`Pose (P,)` from a CSV with columns rx_rad,ry_rad,rz_rad,tx_mm,ty_mm,tz_mm.
+
+    The `diffpose track` results CSV has these columns too: its rows with empty pose fields
+    (untracked frames) are skipped, and where it has a `body` column naming several bodies,
+    `body` picks one.
+    """
     import numpy as np
 
     from .geometry import Pose
@@ -171,11 +179,26 @@ def read_poses_csv(path):
         raise ValueError(f"{path}: line {no0}: missing column(s) {', '.join(missing)}; the "
                          f"header must name {','.join(POSE_COLUMNS)}.")
     idx = [header.index(c) for c in POSE_COLUMNS]
+    data = [(no, cells + [""] * (len(header) - len(cells))) for no, cells in rows[1:]]
+    if "body" in header:
+        b = header.index("body")
+        names = sorted({cells[b] for _, cells in data})
+        if body is None and len(names) > 1:
+            raise ValueError(f"{path}: the file has poses of several bodies ({', '.join(names)});"
+                             " pick one with --poses-body.")
+        if body is not None:
+            if body not in names:
+                raise ValueError(f"{path}: no body {body!r} (found: {', '.join(names)}).")
+            data = [(no, cells) for no, cells in data if cells[b] == body]
+    elif body is not None:
+        raise ValueError(f"{path}: --poses-body given, but the file has no 'body' column.")
     vals = []
-    for no, cells in rows[1:]:
-        cells = cells + [""] * (len(header) - len(cells))
-        vals.append([_finite(path, no, c, cells[i]) for c, i in zip(POSE_COLUMNS, idx,
-                                                                    strict=True)])
+    for no, cells in data:
+        fields = [cells[i] for i in idx]
+        if all(f == "" for f in fields):  # an untracked frame of a track file
+            continue
+        vals.append([_finite(path, no, c, f) for c, f in zip(POSE_COLUMNS, fields,
+                                                             strict=True)])
     if not vals:
         raise ValueError(f"{path}: no pose rows after the header.")
     v = np.array(vals)
@@ -259,7 +282,7 @@ def _design(args) -> int:
     lo, hi = _box(args.box)
     geometry = _geometry(args)
     if args.poses is not None:
-        poses = read_poses_csv(args.poses)
+        poses = read_poses_csv(args.poses, args.poses_body)
     else:
         poses, _ = knee_view_poses(args.knee_poses)
     if args.body is not None:

@@ -87,7 +87,8 @@ class Design:
         repair_shift_mm: how far the final repair moved any bead (0 when the penalties had
             already met the separation).
         box_mm: `(lo (3,), hi (3,))`; min_separation_mm, sigma_px, bead_radius_mm: the
-            settings.
+            settings; reference_mm: the body-frame point whose out-of-plane SD is reported
+            (the origin unless `design_markers` was given another).
     """
 
     markers_mm: np.ndarray
@@ -105,6 +106,7 @@ class Design:
     min_separation_mm: float
     sigma_px: float
     bead_radius_mm: float
+    reference_mm: np.ndarray
 
     @property
     def mean_sd_before_mm(self) -> float:
@@ -223,14 +225,14 @@ def _overlap_terms(markers, poses: Pose, geometry: XrayGeometry, radius_mm, fact
 def _make_run(objective: str, iterations: int, n: int):
     pi, pj = _pair_indices(n)
 
-    def stats(x, poses, geometry, sigma, sep, radius, factor):
-        sd = out_of_plane_sd(x, poses, geometry, sigma)
+    def stats(x, poses, geometry, sigma, sep, radius, factor, ref):
+        sd = out_of_plane_sd(x, poses, geometry, sigma, reference_mm=ref)
         sep_short = 1.0 - _safe_norm(x[pi] - x[pj]) / sep
         ov = _overlap_terms(x, poses, geometry, radius, factor, pi, pj)
         return sd, sep_short, ov
 
-    def loss(x, mu, scale, poses, geometry, sigma, sep, radius, factor):
-        sd, sep_short, ov = stats(x, poses, geometry, sigma, sep, radius, factor)
+    def loss(x, mu, scale, poses, geometry, sigma, sep, radius, factor, ref):
+        sd, sep_short, ov = stats(x, poses, geometry, sigma, sep, radius, factor, ref)
         s = sd / scale
         obj = _WORST_TAU * jax.nn.logsumexp(s / _WORST_TAU) if objective == "worst" else \
             jnp.mean(s)
@@ -241,7 +243,7 @@ def _make_run(objective: str, iterations: int, n: int):
     grad = jax.grad(loss, has_aux=True)
 
     @jax.jit
-    def run(x0, free, lo, hi, poses, geometry, sigma, sep, radius, factor, lr, mu0, mu1,
+    def run(x0, free, lo, hi, poses, geometry, sigma, sep, radius, factor, ref, lr, mu0, mu1,
             scale):
         b1, b2, eps = 0.9, 0.999, 1e-12
         frac = jnp.arange(iterations) / max(iterations - 1, 1)
@@ -253,7 +255,7 @@ def _make_run(objective: str, iterations: int, n: int):
             x, m, v, k = carry
             mu, lr_k = inputs
             g, (obj, sd, sep_short, ov) = grad(x, mu, scale, poses, geometry, sigma, sep,
-                                               radius, factor)
+                                               radius, factor, ref)
             g = jnp.where(free[:, None] & jnp.isfinite(g), g, 0.0)
             k = k + 1
             m = b1 * m + (1 - b1) * g
@@ -311,7 +313,7 @@ def design_markers(markers_mm, geometry: XrayGeometry, poses: Pose, *, box_mm,
                    min_separation_mm, sigma_px, objective: str = "mean", fixed=None,
                    bead_radius_mm: float = 0.5, overlap_factor: float = 1.5,
                    iterations: int = 600, learning_rate_mm: float = 1.0,
-                   penalty_weights=(1.0, 1e4)) -> Design:
+                   penalty_weights=(1.0, 1e4), reference_mm=None) -> Design:
     """Optimise bead positions in the body frame for the out-of-plane precision of one view.
 
     Minimises the Cramér–Rao SD of the out-of-plane translation of the body origin (along the
@@ -338,6 +340,8 @@ def design_markers(markers_mm, geometry: XrayGeometry, poses: Pose, *, box_mm,
         poses: world-from-body `Pose` batch `(P,)` (or one pose) of the expected views.
         sigma_px: centroid noise SD (pixels, > 0); the designed layout does not depend on it,
             the reported SDs scale with it.
+        reference_mm: optional `(3,)` body-frame point whose out-of-plane translation is
+            optimised instead of the body origin's (e.g. a joint centre).
 
     Returns a [`Design`][diffpose.analysis._design.Design]; check the gain with the actual
     solver by [`verify_design`][diffpose.analysis._design.verify_design].
@@ -399,12 +403,20 @@ def design_markers(markers_mm, geometry: XrayGeometry, poses: Pose, *, box_mm,
         poses = Pose(poses.quaternion_wxyz[None], poses.translation_mm[None])
     poses = Pose(poses.quaternion_wxyz.reshape(-1, 4).astype(jnp.float64),
                  poses.translation_mm.reshape(-1, 3).astype(jnp.float64))
+    if not (bool(jnp.all(jnp.isfinite(poses.quaternion_wxyz)))
+            and bool(jnp.all(jnp.isfinite(poses.translation_mm)))):
+        raise ValueError("design_markers: poses contain NaN or inf; pass only the expected "
+                         "(finite) poses.")
     if not bool(jnp.all(depth_mm(geometry, poses.apply(jnp.asarray(x0))) > 1.0)):
         raise ValueError("design_markers: some starting beads are on or behind the source plane "
                          "at some pose; check the poses (world-from-body, mm).")
 
     run, stats = _make_run(objective, int(iterations), n)
-    args = (poses, geometry, sigma, sep, radius, factor)
+    ref = np.zeros(3) if reference_mm is None else np.asarray(reference_mm, dtype=np.float64)
+    if ref.shape != (3,) or not np.all(np.isfinite(ref)):
+        raise ValueError(f"design_markers: reference_mm must be a finite (3,) point in the body "
+                         f"frame; got shape {ref.shape}.")
+    args = (poses, geometry, sigma, sep, radius, factor, jnp.asarray(ref))
     sd0, _, ov0 = (np.asarray(a) for a in stats(jnp.asarray(x0), *args))
     if not np.all(np.isfinite(sd0)) or np.any(sd0 > 1e6):
         raise ValueError("design_markers: degenerate start: the out-of-plane bound is not "
@@ -441,7 +453,7 @@ def design_markers(markers_mm, geometry: XrayGeometry, poses: Pose, *, box_mm,
                   overlaps_before=int(np.sum(ov0 > 0)), overlaps_after=int(np.sum(ov1 > 0)),
                   min_distance_mm=dmin, repair_shift_mm=shift, box_mm=(lo, hi),
                   min_separation_mm=float(sep), sigma_px=float(sigma),
-                  bead_radius_mm=float(radius))
+                  bead_radius_mm=float(radius), reference_mm=ref)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -465,7 +477,8 @@ def verify_design(design: Design, geometry: XrayGeometry, poses: Pose, *, trials
 
     Noisy pixels (`sigma_px`, default the design's) of the true `poses` are solved for both
     layouts with the same seed (`monte_carlo_sd`); the out-of-plane RMS error of the body
-    origin, averaged over the poses, gives the measured gain. Near-coplanar starting layouts
+    origin (or of the design's `reference_mm`), averaged over the poses, gives the measured
+    gain. Near-coplanar starting layouts
     are solved as they are (their `CoplanarMarkersWarning` is silenced here: starting at the
     truth, `init_at_truth=True`, measures precision without the mirror ambiguity).
     """
@@ -476,7 +489,8 @@ def verify_design(design: Design, geometry: XrayGeometry, poses: Pose, *, trials
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CoplanarMarkersWarning)
         start = RigidBody(design.initial_markers_mm, design.bead_radius_mm, name="start")
-    kw = dict(trials=trials, seed=seed, init_at_truth=init_at_truth)
+    kw = dict(trials=trials, seed=seed, init_at_truth=init_at_truth,
+              reference_mm=design.reference_mm)
     before = monte_carlo_sd(start, poses, geometry, sigma, **kw)
     after = monte_carlo_sd(design.body(), poses, geometry, sigma, **kw)
     b, a = before.rmse[5], after.rmse[5]
