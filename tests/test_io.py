@@ -469,6 +469,35 @@ def test_pydicom_test_files_match_pydicom(name):
     np.testing.assert_allclose(np.asarray(r.frames, dtype=float), expected.astype(float), atol=1.0)
 
 
+def test_real_compressed_cine_without_geometry_tags():
+    # A real scanner's 30-frame JPEG baseline YBR_FULL_422 cine (shipped with pydicom): no
+    # geometry tags at all, timing from FrameTime, colour converted to grey with a note.
+    r = read_radiographs(_testfile("examples_ybr_color.dcm"))
+    assert r.frames.shape == (30, 240, 320) and r.frames.dtype == np.uint8
+    assert r.pixel_spacing_mm is None and r.geometry_hints.sid_mm is None
+    assert r.geometry_hints.primary_angle_deg is None and r.geometry_hints.sod_mm is None
+    assert r.frame_time_source == "FrameTime" and r.frame_time_s.shape == (30,)
+    assert np.all(np.diff(r.frame_time_s) > 0)
+    assert any("YBR_FULL_422" in n for n in r.notes)
+    with pytest.raises(ValueError, match="DistanceSourceToDetector"):
+        r.nominal_geometry()
+
+
+def test_image_intensifier_style_frames(tmp_path):
+    # 8-bit frames, circular field, IntensifierSize but no pixel spacing (it depends on the
+    # selected field): the hints report what is there and nothing else.
+    v, u = np.mgrid[0:64, 0:64]
+    field = (u - 31.5) ** 2 + (v - 31.5) ** 2 < 30**2
+    frames = np.where(field, _noise((3, 64, 64), np.uint8, 200) + 40, 0).astype(np.uint8)
+    path = write_dicom(tmp_path / "ii.dcm", frames, sid_mm=1000, transfer_syntax="jpeg-ls-lossless",
+                       extra_tags={"IntensifierSize": "230"})
+    r = read_radiographs(path)
+    np.testing.assert_array_equal(np.asarray(r.frames), frames)
+    assert r.geometry_hints.intensifier_size_mm == 230.0
+    assert r.pixel_spacing_mm is None and r.geometry_hints.sid_mm == 1000
+    assert not blank_frames(r.frames).any()
+
+
 def test_jpeg_lossless_process14_if_shipped():
     path = None
     for name in ("JPEGLosslessP14SV1_1s_1f_8b.dcm", "SC_rgb_jpeg_lossless_gdcm.dcm", "JPEG-LL.dcm"):
