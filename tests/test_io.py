@@ -224,7 +224,10 @@ def test_lazy_indexing_matches_numpy(tmp_path):
     np.testing.assert_array_equal(lazy[...], frames)
     assert lazy[4:2].shape == (0, 9, 11)
     np.testing.assert_array_equal(np.stack(list(lazy)), frames)
-    np.testing.assert_array_equal(np.asarray(lazy, dtype=np.float32), frames.astype(np.float32))
+    as_float = np.asarray(lazy, dtype=np.float32)
+    assert as_float.dtype == np.float32
+    np.testing.assert_array_equal(as_float, frames.astype(np.float32))
+    assert lazy.__array__(np.dtype(np.float64)).dtype == np.float64
     first = lazy[0]
     first[...] = 0  # returned arrays are independent copies
     np.testing.assert_array_equal(lazy[0], frames[0])

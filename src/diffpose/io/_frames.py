@@ -167,7 +167,8 @@ class LazyFrames:
         return out
 
     def _gather(self, indices: list[int], dtype: Any = None) -> np.ndarray:
-        out = np.empty((len(indices), *self._frame_shape), dtype=dtype or self._dtype)
+        dtype = self._dtype if dtype is None else np.dtype(dtype)  # (a np.dtype is falsy)
+        out = np.empty((len(indices), *self._frame_shape), dtype=dtype)
         if indices == list(range(self._n)):
             for j, frame in enumerate(self):
                 out[j] = frame  # cast frame by frame: the cine is allocated once, as `dtype`
@@ -242,8 +243,7 @@ class LazyFrames:
 def blank_frames(frames: Any, *, min_range: float = 1.0) -> np.ndarray:
     """`(T,)` bool: True for frames with no image content (all black, saturated or constant).
 
-    A frame is blank when `max - min < min_range` over its pixels (NaN pixels count as
-    blank frames too). Such frames carry no bead information; tracking should skip them
+    A frame is blank when `max - min < min_range` over its pixels, or when it holds a NaN. Such frames carry no bead information; tracking should skip them
     rather than report fitted poses. Works frame by frame on a `LazyFrames` (one decoded
     frame in memory at a time) or on any `(T, H, W)` array.
 
