@@ -167,7 +167,7 @@ class LazyFrames:
         return out
 
     def _gather(self, indices: list[int], dtype: Any = None) -> np.ndarray:
-        dtype = self._dtype if dtype is None else np.dtype(dtype)  # (a np.dtype is falsy)
+        dtype = self._dtype if dtype is None else np.dtype(dtype)
         out = np.empty((len(indices), *self._frame_shape), dtype=dtype)
         if indices == list(range(self._n)):
             for j, frame in enumerate(self):
