@@ -884,6 +884,30 @@ def test_stack_errors(tmp_path):
         read_image_stack([])
 
 
+def test_truncated_png_in_a_stack(tmp_path):
+    frames = _noise((3, 40, 50), np.uint16, 65535)
+    paths = write_png_stack(tmp_path / "s", frames)
+    paths[1].write_bytes(paths[1].read_bytes()[:200])
+    r = read_radiographs(tmp_path / "s")  # headers are intact: the stack opens
+    np.testing.assert_array_equal(r.frames[2], frames[2])
+    with pytest.raises(RadiographReadError, match="frame_00001.png: image could not be decoded"):
+        r.frames[1]
+    with pytest.raises(RadiographReadError, match="frame_00001.png: image could not be decoded"):
+        list(r.frames)
+
+
+def test_bilevel_and_palette_images(tmp_path):
+    bits = np.random.default_rng(2).integers(0, 2, (6, 7)).astype(bool)
+    Image.fromarray(bits).save(tmp_path / "b.png")
+    r = read_radiographs(tmp_path / "b.png")
+    np.testing.assert_array_equal(r.frames[0], bits.astype(np.uint8) * 255)
+    assert r.frames[0].flags.writeable
+    grey = _noise((1, 6, 7), np.uint8, 255)[0]
+    Image.fromarray(grey).convert("P").save(tmp_path / "p.png")
+    p = read_radiographs(tmp_path / "p.png").frames[0]
+    assert p.dtype == np.uint8 and np.abs(p.astype(int) - grey).max() <= 8
+
+
 def test_natural_key():
     names = ["f10.png", "f2.png", "F1.png", "f2b.png"]
     assert sorted(names, key=natural_key) == ["F1.png", "f2.png", "f2b.png", "f10.png"]

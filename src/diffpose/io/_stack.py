@@ -53,7 +53,7 @@ def _open(path: str) -> Any:
 def _to_grey(im: Any, path: str, page: int) -> np.ndarray:
     mode = im.mode
     if mode == "1":
-        return np.asarray(im.convert("L"))
+        return np.array(im.convert("L"), dtype=np.uint8, copy=True)
     if mode == "P":
         im = im.convert("RGB")
         mode = "RGB"
