@@ -243,9 +243,10 @@ class LazyFrames:
 def blank_frames(frames: Any, *, min_range: float = 1.0) -> np.ndarray:
     """`(T,)` bool: True for frames with no image content (all black, saturated or constant).
 
-    A frame is blank when `max - min < min_range` over its pixels, or when it holds a NaN. Such frames carry no bead information; tracking should skip them
-    rather than report fitted poses. Works frame by frame on a `LazyFrames` (one decoded
-    frame in memory at a time) or on any `(T, H, W)` array.
+    A frame is blank when `max - min < min_range` over its pixels, or when it holds a NaN. Such
+    frames carry no bead information; tracking should skip them rather than report fitted poses.
+    Works frame by frame on a `LazyFrames` (one decoded frame in memory at a time) or on any
+    `(T, H, W)` array.
 
     Raises:
         ValueError: `frames` is not `(T, H, W)` or `min_range` is not positive.
