@@ -225,7 +225,7 @@ def test_cli_random_start(tmp_path, capsys):
     assert markers.shape == (8, 3) and not fixed.any()
     assert np.all(np.abs(markers) <= 20.0)
     dist = np.linalg.norm(markers[:, None] - markers[None], axis=-1)[np.triu_indices(8, 1)]
-    assert dist.min() >= 5.0 - 1e-5  # CSV rounding to 1e-6 mm
+    assert dist.min() >= 5.0  # written exactly (repr)
     with open(out / "history.csv", newline="") as f:
         hist = list(csv.DictReader(f))
     assert len(hist) == ITER and "mean_sd_mm" in hist[0]

@@ -314,7 +314,7 @@ def _design(args) -> int:
     os.makedirs(args.out, exist_ok=True)
     markers_path = os.path.join(args.out, "markers.csv")
     _write_csv(markers_path, ["x_mm", "y_mm", "z_mm", "fixed"],
-               [[f"{x:.6f}" for x in row] + [int(f)]
+               [[repr(float(x)) for x in row] + [int(f)]  # exact: the separation holds
                 for row, f in zip(design.markers_mm, design.fixed, strict=True)])
     cols = design.history.as_columns()
     _write_csv(os.path.join(args.out, "history.csv"), list(cols),
