@@ -661,6 +661,14 @@ def test_repr_summarises(tmp_path):
     assert "3 x 4 x 5 uint16" in text and "ImagerPixelSpacing" in text and "1 s" in text
     bare = read_radiographs(write_dicom(tmp_path / "b.dcm", _noise((1, 2, 2))))
     assert "no spacing" in repr(bare) and "no times" in repr(bare)
+    text = read_radiographs(path).describe()
+    assert "frames: 3 x 4 x 5 uint16" in text
+    assert "du = 0.2 mm, dv = 0.2 mm (ImagerPixelSpacing)" in text
+    assert "median step 500 ms (FrameTime)" in text
+    assert "sid_mm: 1000.0" in text and "sod_mm: -" in text
+    lines = bare.describe().splitlines()
+    assert "pixel spacing: - (no ImagerPixelSpacing or PixelSpacing)" in lines
+    assert "frame times: - (no FrameTimeVector, FrameTime or CineRate)" in lines
 
 
 def test_write_dicom_rejects_bad_input(tmp_path):

@@ -325,6 +325,38 @@ class Radiographs:
             f"sid_mm={self.geometry_hints.sid_mm}, from {source})"
         )
 
+    def describe(self) -> str:
+        """A multi-line, human-readable account: frames, spacing, timing, every geometry hint
+        (missing ones shown as "-"), the conversions made and the notes (for a CLI `info`)."""
+        t, h, w = (int(x) for x in self.frames.shape)
+        lines = [
+            f"source: {self.paths[0] if len(self.paths) == 1 else f'{len(self.paths)} files'}",
+            f"frames: {t} x {h} x {w} {self.frames.dtype} (T x rows x cols)",
+        ]
+        if self.pixel_spacing_mm is None:
+            lines.append("pixel spacing: - (no ImagerPixelSpacing or PixelSpacing)")
+        else:
+            du, dv = self.pixel_spacing_mm
+            lines.append(
+                f"pixel spacing: du = {du:g} mm, dv = {dv:g} mm ({self.pixel_spacing_source})"
+            )
+        if self.frame_time_s is None:
+            lines.append("frame times: - (no FrameTimeVector, FrameTime or CineRate)")
+        elif t > 1:
+            step = float(np.median(np.diff(self.frame_time_s)))
+            lines.append(
+                f"frame times: 0 to {float(self.frame_time_s[-1]):.6g} s, median step "
+                f"{step * 1000:.4g} ms ({self.frame_time_source})"
+            )
+        else:
+            lines.append(f"frame times: one frame ({self.frame_time_source})")
+        for field in dataclasses.fields(self.geometry_hints):
+            value = getattr(self.geometry_hints, field.name)
+            lines.append(f"{field.name}: {'-' if value is None else value}")
+        lines.append(f"inverted: {self.inverted}, rescaled: {self.rescaled}")
+        lines.extend(f"note: {n}" for n in self.notes)
+        return "\n".join(lines)
+
     @property
     def shape(self) -> tuple[int, int]:
         """`(rows, cols)` of one frame, the order of `XrayGeometry.shape`."""
