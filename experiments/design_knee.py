@@ -41,9 +41,9 @@ import numpy as np
 
 import diffpose as dp
 
-try:  # the public names, once re-exported
-    from diffpose import design_markers, monte_carlo_sd, out_of_plane_sd, verify_design
-    from diffpose.analysis import plot_design
+try:  # the public names, once diffpose.analysis re-exports them
+    from diffpose.analysis import (design_markers, monte_carlo_sd, out_of_plane_sd, plot_design,
+                                   verify_design)
 except ImportError:  # pragma: no cover - until then
     from diffpose.analysis._budget import monte_carlo_sd, out_of_plane_sd
     from diffpose.analysis._design import design_markers, plot_design, verify_design

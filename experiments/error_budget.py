@@ -30,9 +30,8 @@ import numpy as np
 
 import diffpose as dp
 
-try:  # the public names, once re-exported
-    from diffpose import error_budget, monte_carlo_sd, plot_error_budget
-    from diffpose.analysis import bead_subsets
+try:  # the public names, once diffpose.analysis re-exports them
+    from diffpose.analysis import bead_subsets, error_budget, monte_carlo_sd, plot_error_budget
 except ImportError:  # pragma: no cover - until then
     from diffpose.analysis._budget import (bead_subsets, error_budget, monte_carlo_sd,
                                            plot_error_budget)
