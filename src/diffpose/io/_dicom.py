@@ -33,7 +33,8 @@ from pydicom.uid import (
     RLELossless,
 )
 
-from ._frames import GeometryHints, LazyFrames, Radiographs, RadiographReadError
+from ._dicom_tags import float_tag, frame_times, geometry_hints
+from ._frames import LazyFrames, Radiographs, RadiographReadError
 
 _PIXEL_DATA = 0x7FE00010
 _FLOAT_PIXEL_DATA = (0x7FE00008, 0x7FE00009)
@@ -278,117 +279,6 @@ def _layout(path: str) -> _Layout:
     return _Layout(path, ds, n_frames, rows, cols, value_offset, opts, in_memory)
 
 
-def _value(ds: Dataset, keyword: str, notes: list[str]) -> Any:
-    """A tag's value from the top level, else from the Enhanced multi-frame functional groups
-    (shared, then the first frame's), else None."""
-    value = ds.get(keyword, None)
-    if value is not None and value != "":
-        return value
-    for group in ("SharedFunctionalGroupsSequence", "PerFrameFunctionalGroupsSequence"):
-        items = ds.get(group, None)
-        if not items:
-            continue
-        for elem in items[0]:
-            if elem.VR != "SQ" or not elem.value:
-                continue
-            inner = elem.value[0].get(keyword, None)
-            if inner is not None and inner != "":
-                where = "shared" if group.startswith("Shared") else "first frame's"
-                notes.append(f"{keyword} taken from the {where} functional group {elem.keyword}")
-                return inner
-    return None
-
-
-def _float(ds: Dataset, keyword: str, notes: list[str]) -> float | None:
-    value = _value(ds, keyword, notes)
-    if value is None or value == "":
-        return None
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        notes.append(f"{keyword} = {value!r} is not a number; ignored")
-        return None
-    if not np.isfinite(out):
-        notes.append(f"{keyword} = {value!r} is not finite; ignored")
-        return None
-    return out
-
-
-def _spacing_uv(ds: Dataset, keyword: str, notes: list[str]) -> tuple[float, float] | None:
-    """DICOM spacing `[row spacing, column spacing]` → our `(du, dv)` = (column, row)."""
-    value = _value(ds, keyword, notes)
-    if value is None or value == "":
-        return None
-    try:
-        row_mm, col_mm = (float(x) for x in value)
-    except (TypeError, ValueError):
-        notes.append(f"{keyword} = {value!r} is not two numbers; ignored")
-        return None
-    if not (np.isfinite(row_mm) and np.isfinite(col_mm) and row_mm > 0 and col_mm > 0):
-        notes.append(f"{keyword} = {value!r} is not two positive numbers; ignored")
-        return None
-    return (col_mm, row_mm)
-
-
-def _text(ds: Dataset, keyword: str) -> str | None:
-    value = ds.get(keyword, None)
-    if value is None:
-        return None
-    text = str(value).strip()
-    return text or None
-
-
-def geometry_hints(ds: Dataset, notes: list[str]) -> GeometryHints:
-    """The `GeometryHints` held in a dataset's tags (None for each missing one)."""
-    meta = getattr(ds, "file_meta", None)
-    tsyntax = None if meta is None else meta.get("TransferSyntaxUID", None)
-    return GeometryHints(
-        sid_mm=_float(ds, "DistanceSourceToDetector", notes),
-        sod_mm=_float(ds, "DistanceSourceToPatient", notes),
-        primary_angle_deg=_float(ds, "PositionerPrimaryAngle", notes),
-        secondary_angle_deg=_float(ds, "PositionerSecondaryAngle", notes),
-        imager_pixel_spacing_mm=_spacing_uv(ds, "ImagerPixelSpacing", notes),
-        pixel_spacing_mm=_spacing_uv(ds, "PixelSpacing", notes),
-        magnification_factor=_float(ds, "EstimatedRadiographicMagnificationFactor", notes),
-        intensifier_size_mm=_float(ds, "IntensifierSize", notes),
-        manufacturer=_text(ds, "Manufacturer"),
-        model=_text(ds, "ManufacturerModelName"),
-        modality=_text(ds, "Modality"),
-        photometric_interpretation=_text(ds, "PhotometricInterpretation"),
-        transfer_syntax=None if not tsyntax else UID(tsyntax).name,
-    )
-
-
-def frame_times(
-    ds: Dataset, n_frames: int, notes: list[str]
-) -> tuple[np.ndarray | None, str | None]:
-    """Per-frame times (s, first frame at 0) from FrameTimeVector, FrameTime or CineRate."""
-    vector = ds.get("FrameTimeVector", None)
-    if vector is not None and vector != "":
-        try:
-            inc_ms = np.atleast_1d(np.asarray([float(x) for x in np.atleast_1d(vector)]))
-        except (TypeError, ValueError):
-            inc_ms = np.array([np.nan])
-        if inc_ms.shape == (n_frames,) and np.all(np.isfinite(inc_ms)) and np.all(inc_ms[1:] > 0):
-            # Increments between frames in ms; the first frame's increment is 0 by definition.
-            return np.cumsum(np.concatenate([[0.0], inc_ms[1:]])) / 1000.0, "FrameTimeVector"
-        notes.append(
-            f"FrameTimeVector has {inc_ms.size} values for {n_frames} frames or non-positive "
-            "increments; ignored"
-        )
-    frame_time_ms = _float(ds, "FrameTime", notes)
-    if frame_time_ms is not None:
-        if frame_time_ms > 0:
-            return np.arange(n_frames) * (frame_time_ms / 1000.0), "FrameTime"
-        notes.append(f"FrameTime = {frame_time_ms} ms is not positive; ignored")
-    rate = _float(ds, "CineRate", notes)
-    if rate is not None:
-        if rate > 0:
-            return np.arange(n_frames) / rate, "CineRate"
-        notes.append(f"CineRate = {rate} is not positive; ignored")
-    return None, None
-
-
 @dataclasses.dataclass(frozen=True)
 class _Pixels:
     """How stored values become returned values (same for every frame of a file)."""
@@ -428,8 +318,8 @@ def _pixel_plan(
         notes.append(f"{photometric} data inverted on request")
     elif photometric == "MONOCHROME1":
         notes.append("MONOCHROME1 kept as stored (larger = darker on display)")
-    slope = _float(ds, "RescaleSlope", notes)
-    intercept = _float(ds, "RescaleIntercept", notes)
+    slope = float_tag(ds, "RescaleSlope", notes)
+    intercept = float_tag(ds, "RescaleIntercept", notes)
     slope = 1.0 if slope is None else slope
     intercept = 0.0 if intercept is None else intercept
     if not rescale or (slope == 1.0 and intercept == 0.0):
