@@ -194,15 +194,17 @@ def main():
     for i, r in enumerate(rows):
         ax.bar(i, r[2] * 1e3, color=colours[r[0]], alpha=0.5)
         ax.errorbar(i, r[4] * 1e3, yerr=2 * r[5] * 1e3, fmt="ko", ms=3)
-    for grp in groups:
-        ax.bar([], [], color=colours[grp], alpha=0.5, label=grp)
+    from matplotlib.patches import Patch
+
+    ax.legend(handles=[Patch(color=colours[grp], alpha=0.5, label=grp) for grp in groups],
+              fontsize=7)
     ax.set_xticks(range(len(rows)))
-    ax.set_xticklabels([r[1].replace("designed from ", "des. ") for r in rows], rotation=70,
+    ax.set_xticklabels([r[1].replace("designed (worst) from ", "worst, ")
+                        .replace("designed from ", "des. ") for r in rows], rotation=70,
                        fontsize=7)
     ax.set_ylabel("out-of-plane SD (µm)")
     ax.set_title(f"knee view, 8 beads, sigma = {sigma} px: bars = bound, dots = Monte Carlo "
                  "(± 2 SE)", fontsize=9)
-    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out / "design_knee.png", dpi=120)
     best = designs[int(np.argmin([d.mean_sd_after_mm for d in designs]))]
