@@ -121,10 +121,13 @@ class ImagingParams:
         field_centre_px: `(u, v)` centre of the circular field; default the image centre.
         outside_level: pixel value outside the circular field, as a fraction of full scale.
         distortion: an `IntensifierDistortion` or `None`.
-        response: `"log"` (default: pixel ∝ `ln(I0 / I)`, the flat-field-corrected line
-            integral, full scale at `log_range`; what flat panels display) or `"linear"`
+        response: `"log"` (default: pixel ∝ `ln(I0 / I) + log_offset`, the
+            flat-field-corrected line integral, full scale at `log_range`; what flat panels
+            display) or `"linear"`
             (pixel ∝ photon count: an intensifier's camera).
         log_range: line integral mapped to full scale by the log response.
+        log_offset: line integral shown as pixel 0 is `−log_offset` (scatter makes air
+            regions slightly negative; without an offset their noise would be clipped).
         fill_fraction: fraction of full scale that the unattenuated beam reaches (linear);
             `None` (default) leaves 6 noise SDs of headroom below full scale, so that noise
             is not clipped: `photons / (photons + 6·√(photons + electronic_noise²))`.
@@ -151,6 +154,7 @@ class ImagingParams:
     distortion: IntensifierDistortion | None = None
     response: str = "log"
     log_range: float = 8.0
+    log_offset: float = 0.3
     fill_fraction: float | None = None
 
     def __post_init__(self):
@@ -177,6 +181,7 @@ class ImagingParams:
         _real(self.vignetting, "vignetting", lo=0, hi=0.95)
         _real(self.outside_level, "outside_level", lo=0, hi=1)
         _real(self.log_range, "log_range", lo=0, lo_open=True)
+        _real(self.log_offset, "log_offset", lo=0)
         if self.fill_fraction is not None:
             _real(self.fill_fraction, "fill_fraction", lo=0, hi=1, lo_open=True)
         if not isinstance(self.exact_poisson, bool):
@@ -855,11 +860,12 @@ class Renderer:
         else:
             cv2.max(counts, 1e-3, dst=counts)
             cv2.log(counts, counts)
-            scale = full / p.log_range
+            scale = full / (p.log_range + p.log_offset)
             if inverted:
                 scale = -scale
-            # scale · (ln I0 − ln count) + offset
-            val = cv2.addWeighted(self._log_gain, scale, counts, -scale, offset, dtype=depth)
+            # scale · (ln I0 − ln count + log_offset) + offset
+            val = cv2.addWeighted(self._log_gain, scale, counts, -scale,
+                                  offset + scale * p.log_offset, dtype=depth)
         if depth == cv2.CV_16U and p.bit_depth < 16:
             cv2.min(val, full, dst=val)
         if self._outside.size:
