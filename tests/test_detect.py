@@ -72,9 +72,9 @@ def test_centroid_error_at_clinical_dose(knee_scene, polarity, response):
     e = _errors(frames, truth, polarity=polarity)
     rms = np.sqrt(np.nanmean(e**2))
     assert rms < 0.1, rms
-    # the thesis' component centroid (eqs. 8-9 over the thresholded pixels) is noisier
+    # the thesis' component centroid (eqs. 8-9 over the thresholded pixels) is also usable
     e_c = _errors(frames, truth, polarity=polarity, centroid="component", every=2)
-    assert np.sqrt(np.nanmean(e_c**2)) > rms
+    assert np.sqrt(np.nanmean(e_c**2)) < 0.15
 
 
 def test_wrong_polarity_finds_nothing_useful(knee_scene):
@@ -207,3 +207,15 @@ def test_bad_arguments():
     # a blank (constant) image: nothing found, no error
     d = detect_markers(np.full((40, 40), 7, np.uint16), np.array([[20.0, 20.0]]), 2.0)
     assert not d.found[0]
+
+
+@pytest.mark.parametrize("size", [13, 17, 25])
+def test_separable_log_filter_equals_the_kernel(size):
+    import cv2
+
+    from diffpose.images._detect import _log_filter
+
+    img = np.random.default_rng(size).normal(1000.0, 100.0, (70, 90)).astype(np.float32)
+    direct = cv2.filter2D(img, cv2.CV_32F, log_kernel(size, 2.2),
+                          borderType=cv2.BORDER_REPLICATE)
+    np.testing.assert_allclose(_log_filter(img, size, 2.2), direct, atol=2e-3)

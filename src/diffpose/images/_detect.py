@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 
 import cv2
 import numpy as np
@@ -184,6 +183,43 @@ def log_kernel(size: int, sigma: float, *, inverted: bool = True) -> np.ndarray:
     return k
 
 
+_SEPARABLE: dict = {}
+
+
+def _log_filter(img: np.ndarray, size: int, sigma: float) -> np.ndarray:
+    """`img` (float32) correlated with `log_kernel(size, sigma)`, border replicated.
+
+    Small kernels go to `cv2.filter2D`; from 13 × 13 on (where OpenCV switches to a DFT that
+    is slow on small images) the kernel is applied as the sum of its separable parts —
+    `−(x² g ⊗ g + g ⊗ y² g − 2σ² g ⊗ g) / (σ⁴ Σg) + c · box`, exactly the same kernel up to
+    Matlab's `eps` truncation of the Gaussian, which only matters beyond ~8.5σ.
+    """
+    if size <= 11:
+        return cv2.filter2D(img, cv2.CV_32F, log_kernel(size, sigma),
+                            borderType=cv2.BORDER_REPLICATE)
+    key = (int(size), float(sigma))
+    parts = _SEPARABLE.get(key)
+    if parts is None:
+        half = size // 2
+        x = np.arange(-half, half + 1, dtype=np.float64)
+        g = np.exp(-x * x / (2.0 * sigma * sigma))
+        norm = float(np.outer(g, g).sum()) * sigma**4
+        full = np.outer(g, g) * (x[:, None] ** 2 + x[None, :] ** 2 - 2 * sigma * sigma) / norm
+        c = float(full.mean())  # Matlab's zero-sum shift (inverted below)
+        gs = (g / np.sqrt(norm)).astype(np.float32)
+        x2g = (x * x * g / np.sqrt(norm)).astype(np.float32)
+        parts = (gs, x2g, np.float32(2.0 * sigma * sigma), np.float32(c))
+        _SEPARABLE[key] = parts
+    gs, x2g, two_s2, c = parts
+    b = cv2.BORDER_REPLICATE
+    out = cv2.sepFilter2D(img, cv2.CV_32F, x2g, gs, borderType=b)
+    out += cv2.sepFilter2D(img, cv2.CV_32F, gs, x2g, borderType=b)
+    out -= two_s2 * cv2.sepFilter2D(img, cv2.CV_32F, gs, gs, borderType=b)
+    out -= c * cv2.boxFilter(img, cv2.CV_32F, (size, size), normalize=False, borderType=b)
+    np.negative(out, out=out)  # inverted LoG
+    return out
+
+
 def _as_image(image) -> np.ndarray:
     img = np.asarray(image)
     if img.ndim == 3 and img.shape[-1] in (3, 4):
@@ -315,8 +351,7 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
     if sign < 0:
         np.negative(patches, out=patches)
     mosaic = np.ascontiguousarray(patches.transpose(1, 0, 2).reshape(big, k * big))
-    resp = cv2.filter2D(mosaic, cv2.CV_32F, log_kernel(ksize, params.log_sigma_px),
-                        borderType=cv2.BORDER_REPLICATE)
+    resp = _log_filter(mosaic, ksize, params.log_sigma_px)
     resp = resp.reshape(big, k, big).transpose(1, 0, 2)[:, m:m + s, m:m + s]
     win = patches[:, m:m + s, m:m + s]
     inside = (((rr[:, m:m + s] >= 0) & (rr[:, m:m + s] < rows))[:, :, None]
@@ -363,11 +398,10 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
     rv[:, :, :s] = resp.transpose(1, 0, 2)
     peak_resp = np.full(num, -np.inf, np.float32)
     np.maximum.at(peak_resp, flat, rv.ravel())
-    rflat = np.where(inside, resp, np.nan).reshape(k, -1)
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(rflat, axis=1)
-        mad = 1.4826 * np.nanmedian(np.abs(rflat - med[:, None]), axis=1)
+    # (pixels outside the image count as 0, the zero-sum kernel's response to a flat level)
+    rflat = np.where(inside, resp, 0.0).reshape(k, -1)
+    med = np.median(rflat, axis=1)
+    mad = 1.4826 * np.median(np.abs(rflat - med[:, None]), axis=1)
     floor = med + params.min_snr * np.maximum(mad, 1e-12)
     mins = np.full(num, np.inf, np.float32)
     np.minimum.at(mins, flat, vals)
@@ -564,8 +598,7 @@ def detect_blobs(image, radius_px: float, *, params: DetectionParams | None = No
     if sign < 0:
         np.negative(img_p, out=img_p)
     ksize = params.kernel_size_for(radius)
-    resp = cv2.filter2D(img_p, cv2.CV_32F, log_kernel(ksize, params.log_sigma_px),
-                        borderType=cv2.BORDER_REPLICATE)
+    resp = _log_filter(img_p, ksize, params.log_sigma_px)
     if mask is not None:
         mask = np.asarray(mask, bool)
         if mask.shape != img.shape:
