@@ -86,6 +86,13 @@ def _newton_inverse(forward, target, steps: int, tol, scale=1.0):
     return jax.vmap(one)(flat).reshape(target.shape)
 
 
+@eqx.filter_jit
+def _invert(model, target, steps: int, tol: float, scale):
+    # One cached executable per model structure and input shape: the eager path would trace a
+    # fresh scan (a new closure) on every call.
+    return _newton_inverse(model.distort, target, steps, tol, scale)
+
+
 def _tol(dtype):
     return 1e-10 if dtype == jnp.float64 else 1e-5
 
@@ -163,7 +170,7 @@ class BrownConrady(eqx.Module):
         inverse within reach (beyond the radius where the radial map folds back) come back NaN.
         """
         d = jnp.asarray(distorted)
-        return _newton_inverse(self.distort, d, steps, _tol(d.dtype))
+        return _invert(self, d, int(steps), _tol(d.dtype), jnp.ones((), d.dtype))
 
     # pixels -----------------------------------------------------------------------------------
     def distort_projection(self, ideal_px, focal_px, principal_point_px) -> jnp.ndarray:
@@ -289,7 +296,7 @@ class IntensifierDistortion(eqx.Module):
         model has no inverse within reach)."""
         px = jnp.asarray(pixels)
         scale = jnp.max(jnp.abs(self.centre_px)) + self.radius_px
-        return _newton_inverse(self.distort, px, steps, _tol(px.dtype), scale)
+        return _invert(self, px, int(steps), _tol(px.dtype), scale)
 
     def distort_projection(self, ideal_px, focal_px=None, principal_point_px=None):
         """Same as `distort` (the intensifier acts on pixels; the intrinsics are not used)."""
