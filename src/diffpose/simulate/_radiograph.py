@@ -60,7 +60,9 @@ from ._distortion import IntensifierDistortion
 from ._knee import KneeSequence
 
 _BIT_DEPTHS = (8, 10, 12, 16)
-_BUCKETS = (3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 40, 48, 64, 80, 96, 128, 160, 192, 256)
+# Patch half-sizes: every size up to 24 px (little wasted area for the common small beads),
+# coarser above (few large spheres).
+_BUCKETS = tuple(range(3, 25)) + (28, 32, 40, 48, 64, 80, 96, 128, 160, 192, 256)
 _MARGIN_PX = 256
 # Below this expected count a pixel's quantum noise is drawn from the exact Poisson law.
 _GAUSS_MIN_PHOTONS = 30.0
@@ -775,7 +777,7 @@ class Renderer:
         if p.psf_sigma_px > 0:
             # The PSF acts on the continuous image, before the pixels integrate it: blur the
             # supersampled absorption, then average over each pixel. (Blurring the pixel
-            # image instead would keep the pixel-sampling bias of small spots, below.)
+            # image instead would keep the pixel-sampling bias of spots of 1-2 px radius.)
             # All beads' patches stacked into one tall image and blurred at once: each patch
             # has a margin of > 4 PSF SDs + 1.5 px where the absorption is zero, so what
             # leaks between neighbours is a Gaussian tail of < 1e-4 of the bead's edge.
@@ -786,7 +788,14 @@ class Renderer:
             a = cv2.GaussianBlur(a, (ksize, ksize), sigma, sigmaY=sigma,
                                  borderType=cv2.BORDER_CONSTANT)
             tr = 1.0 - a.reshape(k, n, n)
-        return tr.reshape(-1, size, ss, size, ss).mean(axis=(2, 4), dtype=np.float64)
+        else:
+            tr = tr.astype(np.float32)
+        # Average the rays of each pixel: an exact ss × ss block mean (INTER_AREA, integer
+        # factor) over all beads' patches at once.
+        k, n = tr.shape[0], off.size
+        tr = cv2.resize(np.ascontiguousarray(tr).reshape(k * n, n), (size, k * size),
+                        interpolation=cv2.INTER_AREA).reshape(k, size, size)
+        return tr.astype(np.float64)
 
     def expected(self, k: int) -> np.ndarray:
         """Noise-free expected photon counts `(rows, cols)` float32 of frame `k`."""
@@ -808,8 +817,8 @@ class Renderer:
         sigma = min(rows, cols) / 12.0 / f
         # reflect at the image edges so that the scatter level does not drop there
         small = cv2.GaussianBlur(small, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
-        big = cv2.resize(small, (cols, rows), interpolation=cv2.INTER_LINEAR)
-        return cv2.multiply(big, self.params.scatter_fraction, dst=big)
+        cv2.multiply(small, self.params.scatter_fraction, dst=small)
+        return cv2.resize(small, (cols, rows), interpolation=cv2.INTER_LINEAR)
 
     def _check_index(self, k) -> int:
         if isinstance(k, bool) or not isinstance(k, numbers.Integral):
