@@ -751,24 +751,24 @@ class Renderer:
             dv = ((qv[None] - uv_s[..., 1:2]) * mm_v).astype(np.float32)
             rem = r2.astype(np.float32) - dv[..., :, None] ** 2 - du[..., None, :] ** 2
         else:
-            # The distortion is smooth: undistort a 1-pixel lattice around each bead and
-            # interpolate it bilinearly to the rays (error ~ |∂²D| / 8 ≈ 1e-3 px at most).
-            nodes = np.arange(-h - 1, h + 2, dtype=np.float64)
-            nu = centre_px[:, 0, None, None] + nodes[None, None, :]
-            nv = centre_px[:, 1, None, None] + nodes[None, :, None]
-            lattice = dist.undistort(np.stack(np.broadcast_arrays(nu, nv), -1))
-            i0 = np.floor(off).astype(np.int64)
-            frac = off - i0
-            i0 = i0 + h + 1
-            a = lattice[:, i0]  # rows (v) at i0: (k, P·ss, h-nodes, 2)
-            b = lattice[:, i0 + 1]
-            rows = a + frac[None, :, None, None] * (b - a)
-            c0 = rows[:, :, i0]
-            c1 = rows[:, :, i0 + 1]
-            ideal = c0 + frac[None, None, :, None] * (c1 - c0)  # (k, P·ss, P·ss, 2)
-            du = (ideal[None, ..., 0] - uv_s[..., 0, None, None]) * mm_u[..., None]
-            dv = (ideal[None, ..., 1] - uv_s[..., 1, None, None]) * mm_v[..., None]
-            rem = (r2 - du ** 2 - dv ** 2).astype(np.float32)
+            # The distortion is smooth: over a bead's patch its inverse is a quadratic in the
+            # offset from the patch centre to ~1e-4 px (the cubic terms of a few-percent
+            # pincushion over ±h pixels), fitted to a 5 × 5 lattice of exact inverses.
+            o5 = np.linspace(-h, h, 5)
+            ou, ov = (x.ravel() for x in np.meshgrid(o5, o5))
+            design = np.stack([np.ones_like(ou), ou, ov, ou * ou, ou * ov, ov * ov], 1)
+            pts = centre_px[:, None, :] + np.stack([ou, ov], 1)[None]
+            ideal = dist.undistort(pts) - centre_px[:, None, :]  # (k, 25, 2), relative
+            coef = np.einsum("pq,kqc->kpc", np.linalg.pinv(design), ideal)  # (k, 6, 2)
+            du_, dv_ = off[None, None, :], off[None, :, None]  # ray offsets along u, v
+            rem = r2.astype(np.float32)
+            for c, mm in ((0, mm_u), (1, mm_v)):
+                a = coef[:, :, c, None, None]
+                ideal_c = (a[:, 0] + a[:, 1] * du_ + a[:, 2] * dv_ + a[:, 3] * du_ * du_
+                           + a[:, 4] * du_ * dv_ + a[:, 5] * dv_ * dv_)  # (k, v, u)
+                d = ((ideal_c[None] - (uv_s[..., c] - centre_px[None, :, c])[..., None, None])
+                     * mm[..., None]).astype(np.float32)
+                rem = rem - d * d
         np.maximum(rem, np.float32(0.0), out=rem)
         np.sqrt(rem, out=rem)
         rem *= (-2.0 * mu)[None, :, None, None].astype(np.float32)
