@@ -63,6 +63,9 @@ class DetectionParams:
             response must exceed the window's median response by `min_snr` robust SDs
             (1.4826 · MAD), so that a window with no bead (occluded, out of the field) returns
             nothing instead of a noise blob. 0 turns it off.
+        median_px: 3 or 5: a median prefilter of the search windows (and of the centroid
+            patches) against impulse noise — saturated or dead pixels, the log of zero
+            photon counts in very low-dose frames; 0 (default): none, as in the thesis.
     """
 
     window_px: int | None = None
@@ -79,6 +82,7 @@ class DetectionParams:
     centroid: str = "refined"
     refine_steps: int = 2
     min_snr: float = 5.0
+    median_px: int = 0
 
     def __post_init__(self):
         if self.polarity not in ("bright", "dark"):
@@ -103,6 +107,9 @@ class DetectionParams:
                              f"sum to 1; got {ws}.")
         if not 0 <= self.min_area_ratio < self.max_area_ratio:
             raise ValueError("DetectionParams: need 0 ≤ min_area_ratio < max_area_ratio.")
+        if self.median_px not in (0, 3, 5):
+            raise ValueError(f"DetectionParams: median_px must be 0, 3 or 5; got "
+                             f"{self.median_px!r}.")
         if not (np.isfinite(self.min_snr) and self.min_snr >= 0):
             raise ValueError("DetectionParams: min_snr must be ≥ 0.")
         if not self.shape_margin_px >= 0:
@@ -265,7 +272,8 @@ def _gather(img, r0, c0, size: int) -> np.ndarray:
     return out
 
 
-def _refine_centroids(img, sign: float, uv: np.ndarray, radius: np.ndarray, steps: int):
+def _refine_centroids(img, sign: float, uv: np.ndarray, radius: np.ndarray, steps: int,
+                      median_px: int = 0):
     """Background-subtracted intensity-weighted centroids (eqs. 8–9), all beads at once.
 
     For each `(u, v)` the weights are the intensities (times `sign`: −1 for dark beads) minus a
@@ -289,7 +297,10 @@ def _refine_centroids(img, sign: float, uv: np.ndarray, radius: np.ndarray, step
         jj = cu[:, None] + off[None, :]  # (k, P) columns
         ii = cv[:, None] + off[None, :]  # (k, P) rows
         inside = ((jj >= 0) & (jj < cols))[:, None, :] & ((ii >= 0) & (ii < rows))[:, :, None]
-        patch = _gather(img, cv - h, cu - h, off.size).astype(np.float64).reshape(k, -1)
+        patch = _gather(img, cv - h, cu - h, off.size).astype(np.float32)
+        if median_px:
+            patch = np.stack([cv2.medianBlur(q, median_px) for q in patch])
+        patch = patch.astype(np.float64).reshape(k, -1)
         if sign < 0:
             np.negative(patch, out=patch)
         du = np.broadcast_to((jj - uv[:, 0:1])[:, None, :], (k, off.size, off.size)).reshape(k, -1)
@@ -351,6 +362,9 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
     if sign < 0:
         np.negative(patches, out=patches)
     mosaic = np.ascontiguousarray(patches.transpose(1, 0, 2).reshape(big, k * big))
+    if params.median_px:
+        mosaic = cv2.medianBlur(mosaic, params.median_px)
+        patches = np.ascontiguousarray(mosaic.reshape(big, k, big).transpose(1, 0, 2))
     resp = _log_filter(mosaic, ksize, params.log_sigma_px)
     resp = resp.reshape(big, k, big).transpose(1, 0, 2)[:, m:m + s, m:m + s]
     win = patches[:, m:m + s, m:m + s]
@@ -542,7 +556,8 @@ def detect_markers(image, predicted_px, radius_px, *, params: DetectionParams | 
         owner_a = np.empty(0, np.int64)
     if owner_a.size:
         if params.centroid == "refined":
-            uv = _refine_centroids(img, sign, uv, radii[owner_a], params.refine_steps)
+            uv = _refine_centroids(img, sign, uv, radii[owner_a], params.refine_steps,
+                                   params.median_px)
 
         dist = np.hypot(uv[:, 0] - pred[owner_a, 0], uv[:, 1] - pred[owner_a, 1])
         sc = np.ones(owner_a.size)  # a window's only candidate ranks first on every count
@@ -597,6 +612,8 @@ def detect_blobs(image, radius_px: float, *, params: DetectionParams | None = No
     img_p = img.astype(np.float32)
     if sign < 0:
         np.negative(img_p, out=img_p)
+    if params.median_px:
+        img_p = cv2.medianBlur(img_p, params.median_px)
     ksize = params.kernel_size_for(radius)
     resp = _log_filter(img_p, ksize, params.log_sigma_px)
     if mask is not None:
@@ -660,6 +677,7 @@ def detect_blobs(image, radius_px: float, *, params: DetectionParams | None = No
             break
     uv = np.asarray(found, dtype=np.float64).reshape(-1, 2)
     if params.centroid == "refined":
-        uv = _refine_centroids(img, sign, uv, np.full(len(uv), radius), params.refine_steps)
+        uv = _refine_centroids(img, sign, uv, np.full(len(uv), radius), params.refine_steps,
+                               params.median_px)
 
     return uv
