@@ -304,6 +304,35 @@ def test_bad_inputs():
         render_frames(GEOM, [a, b], CLEAN)
     with pytest.raises(IndexError):
         Renderer(GEOM, [a], CLEAN).frame(3)
+    with pytest.raises(ValueError, match="markers_mm"):
+        SceneBody("x", np.zeros((2, 2)), 0.5, dp.Pose.identity())
+    with pytest.raises(ValueError, match="radius_mm"):
+        SceneBody("x", np.zeros((1, 3)), -1.0, dp.Pose.identity())
+    with pytest.raises(TypeError, match="Pose"):
+        SceneBody("x", np.zeros((1, 3)), 0.5, "pose")
+    pose2 = dp.Pose(np.tile([1.0, 0, 0, 0], (2, 1)), np.tile([0.0, 0, 750.0], (2, 1)))
+    moving = SceneBody("m", np.zeros((1, 3)), 0.5, pose2)
+    with pytest.raises(ValueError, match="increase"):
+        render_frames(GEOM, [moving], ImagingParams(), times_s=[0.1, 0.1])
+    with pytest.raises(ValueError, match="times_s"):
+        render_frames(GEOM, [moving], ImagingParams(), times_s=[0.0, 0.1, 0.2])
+    pose3 = dp.Pose(np.tile([1.0, 0, 0, 0], (3, 1)), np.tile([0.0, 0, 750.0], (3, 1)))
+    with pytest.raises(ValueError, match="same number of frames"):
+        render_frames(GEOM, [moving, SceneBody("n", np.zeros((1, 3)), 0.5, pose3)], CLEAN)
+
+
+def test_single_pair_and_float32_geometry():
+    geom32 = dp.XrayGeometry(np.zeros(3, np.float32), np.array([-23.9, -19.9, 1100], np.float32),
+                             np.array([1, 0, 0], np.float32), np.array([0, 1, 0], np.float32),
+                             np.array([0.2, 0.2], np.float32), (200, 240))
+    body = dp.RigidBody(np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10.0]]), 0.5,
+                        name="b")
+    pose = dp.Pose.from_rotvec(np.zeros(3), np.array([0.0, 0.0, 750.0]))
+    frames, truth = render_frames(geom32, (body, pose), CLEAN)
+    assert frames.shape == (1, 200, 240) and truth["b"].visible.all()
+    np.testing.assert_allclose(truth["b"].centres_px[0],
+                               np.asarray(dp.project(geom32, pose.apply(body.markers_mm))),
+                               atol=1e-3)
 
 
 def test_image_intensifier_preset_is_dark_on_texture_in_circle():
