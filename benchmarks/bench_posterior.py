@@ -18,26 +18,37 @@ autocorrelation time, so that the cost per independent sample can be compared.
 Scene: 8 beads uniform in a 50 mm cube, a random orientation, 700 mm from the focus,
 `from_sid(1000, 0.2, (1000, 1000))`, centroid noise `--sigma` px.
 
-    python benchmarks/bench_posterior.py [--repeats 3] [--sigma 0.1]
+    python benchmarks/bench_posterior.py [--repeats 3] [--sigma 0.1] [--sync-dispatch]
+
+`--sync-dispatch` sets `jax_cpu_enable_async_dispatch = False` before JAX's CPU client is
+made: computations then run inline on the calling thread instead of being handed to a worker
+thread, which removes most of the per-call overhead of a tiny executable (a process-wide
+setting; it cannot be changed once the backend exists).
 """
 
 from __future__ import annotations
 
 import argparse
 import platform
+import sys
 import time
 import warnings
 
-import emcee
-import numpy as np
+if "--sync-dispatch" in sys.argv:  # must precede the first JAX computation
+    import jax
 
-import diffpose as dp
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+
+import emcee  # noqa: E402
+import numpy as np  # noqa: E402
+
+import diffpose as dp  # noqa: E402
 
 try:  # the public name once the lead re-exports it
     from diffpose import sample_posterior
 except ImportError:  # pragma: no cover - until then
     from diffpose.analysis._posterior import sample_posterior
-from diffpose.analysis._posterior import LaplaceMove, ShortChainWarning
+from diffpose.analysis._posterior import LaplaceMove, ShortChainWarning  # noqa: E402
 
 
 def _trivial(x):
@@ -58,6 +69,8 @@ def main(argv=None):
     ap.add_argument("--nwalkers", type=int, default=32)
     ap.add_argument("--nsteps", type=int, default=2000)
     ap.add_argument("--sigma", type=float, default=0.1)
+    ap.add_argument("--sync-dispatch", action="store_true",
+                    help="run JAX CPU computations inline (see the module docstring)")
     args = ap.parse_args(argv)
 
     rng = np.random.default_rng(0)
@@ -90,7 +103,7 @@ def main(argv=None):
 
     print(f"# {platform.processor() or platform.machine()}, emcee {emcee.__version__}, "
           f"{args.nwalkers} walkers x {args.nsteps} steps, 6 parameters, best of "
-          f"{args.repeats}")
+          f"{args.repeats}, {'sync' if args.sync_dispatch else 'async'} CPU dispatch")
     print(f"{'moves':<9}{'floor s':>9}{'sampling s':>12}{'ratio':>8}{'total s':>10}"
           f"{'ratio':>8}{'tau_max':>9}{'s per 1k indep.':>17}")
     for name in configs:

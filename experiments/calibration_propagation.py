@@ -24,7 +24,9 @@ proximal mm), the SD of each DOF:
   truth; compare with `total, lin.` = noise + calibration;
 - `calib. share`: the calibration's fraction of the total variance (linearised).
 
-All values are medians over frames. `--quick` uses one cycle and fewer draws.
+All values are medians over frames. `--calibration spec` replaces the cage calibration by the
+independent SDs of a scanner specification (`GeometryPrior.from_sd`: source 2 mm, detector
+rotation 0.5°, principal point 2 px, SID 5 mm). `--quick` uses one cycle and fewer draws.
 Run `python experiments/calibration_propagation.py --help`.
 """
 
@@ -84,6 +86,10 @@ def main(argv=None):
     ap.add_argument("--draws", type=int, default=200)
     ap.add_argument("--noise-draws", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--calibration", choices=("cage", "spec"), default="cage",
+                    help="cage: a simulated cage calibration's covariance; spec: independent "
+                         "SDs of a scanner specification (GeometryPrior.from_sd defaults: "
+                         "source 2 mm, detector rotation 0.5 deg, principal point 2 px, SID 5 mm)")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
     if args.quick:
@@ -93,11 +99,14 @@ def main(argv=None):
     seq = dp.simulate.knee_flexion_sequence(cycles=args.cycles, sigma_px=args.sigma,
                                             seed=args.seed)
     g = seq.geometry
-    cal = cage_calibration(g, args.sigma, args.seed)
+    cal = (cage_calibration(g, args.sigma, args.seed) if args.calibration == "cage"
+           else dp.GeometryPrior.from_sd(g))
     nt = seq.num_frames
-    print(f"knee sequence: {nt} frames, sigma {args.sigma} px; cage calibration SDs: "
+    print(f"knee sequence: {nt} frames, sigma {args.sigma} px; {args.calibration} calibration "
+          "SDs: "
           + ", ".join(f"{n} {s:.3g}" for n, s in zip(cal.parameter_names,
-                                                      np.asarray(cal.standard_errors))))
+                                                      np.sqrt(np.diag(np.asarray(
+                                                          cal.covariance))))))
 
     # --- linearised ------------------------------------------------------------------------
     lin = {}

@@ -4,8 +4,9 @@ The Laplace covariance of [`PoseFit`][diffpose.PoseFit] is the curvature of the 
 its peak; this module samples the whole posterior instead, to check that approximation where it
 may fail (few beads, large centroid noise, a prior from a smoothed track, uncertain calibration):
 
-$$\log p(y,\theta \mid m) = -\frac{1}{2\sigma^2}\sum_i w_i\,\|\pi_\theta(\hat P\,.\mathrm{retract}(y)\;b_i) - m_i\|^2
-  + \log p(y) - \tfrac12\,\phi(\theta)^\top\Sigma_\theta^{-1}\phi(\theta) + \text{const.}$$
+$$\log p(y,\theta \mid m) = -\frac{1}{2\sigma^2}\sum_i w_i\,
+  \|\pi_\theta(P\,b_i) - m_i\|^2 + \log p(P) - \tfrac12\,\phi(\theta)^\top\Sigma_\theta^{-1}
+  \phi(\theta) + \text{const.},\qquad P = M(\theta)\circ\hat P.\mathrm{retract}(y)$$
 
 - `y (6,)`: the tangent of `Pose.retract` about the fitted pose `P̂` (a world-frame rotation
   vector about the body origin, radians, then the translation, mm): the coordinates of
@@ -13,7 +14,10 @@ $$\log p(y,\theta \mid m) = -\frac{1}{2\sigma^2}\sum_i w_i\,\|\pi_\theta(\hat P\
 - `θ (p,)` (optional): geometry increments in the parametrisation of
   `diffpose.calibrate._refine` (source mm, detector rotation about the focal spot rad,
   principal point px, SID mm) about `geometry`, with the calibration covariance as a Gaussian
-  prior (`Calibration` or `GeometryPrior`).
+  prior (`Calibration` or `GeometryPrior`). `M(θ)` is the rigid motion that takes the given
+  camera to the trial one (identity without θ): the pose rides on the camera, as in
+  `refine_jointly`, so the gauge parameters drop out of the likelihood (see
+  `_Model.residuals`).
 - `p(y)`: flat, or Gaussian in the tangent of a prior mean pose (`PosePrior`, e.g. from a
   smoothed track).
 
@@ -37,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..calibrate._refine import BASE_NAMES, Reference, unpack
+from ..calibrate._refine import BASE_NAMES, Reference
 from ..estimate import PoseFit, Status, solve_pose, to_detector_frame
 from ..estimate._camera import rotation_entries, usum
 from ..estimate._validate import check_positive_scalar
@@ -90,8 +94,8 @@ class Posterior(eqx.Module):
       `None` / `()`.
     - `log_prob (S,)`: the log-posterior (up to a constant) of every kept sample.
     - `laplace_covariance (6, 6)`: the Gaussian (Laplace) approximation of the pose at the fit,
-      same coordinates as `samples` (`σ² (JᵀJ)⁻¹` with the priors' information added and, with
-      a calibration, the geometry's uncertainty carried into the world pose): what
+      same coordinates as `samples` (`σ² (JᵀJ)⁻¹` with the priors' information added and,
+      with a calibration, the geometry's uncertainty carried into the world pose): what
       `PoseFit.covariance` claims, for comparison with `covariance`.
     - `autocorr_time (d,)`: integrated autocorrelation time per parameter, steps (emcee's
       estimator, `c = 5`); `acceptance_fraction (nwalkers,)`.
@@ -370,29 +374,23 @@ def _laplace_information(model: _Model, dim: int):
 class _CompiledLogProb:
     """Host-side callable for emcee: `(W, d)` NumPy in, `(W,)` NumPy out.
 
-    One ahead-of-time compiled executable for `nwalkers` walkers with the model closed over as
-    constants (faster per call than passing it as an argument, measured); the stretch move's
-    half-ensembles are padded to that size by repeating rows, so one compilation serves every
-    call (arithmetic is cheap next to the dispatch)."""
+    One ahead-of-time compiled executable per batch size, made on first use (the whole
+    ensemble, and half of it for the stretch move's red/blue halves), with the model closed over
+    as constants: faster per call than passing it as an argument, and than padding the halves
+    to one size (both measured)."""
 
-    def __init__(self, model: _Model, nwalkers: int, dim: int):
-        fn = jax.jit(jax.vmap(model.log_prob))
-        self._size = nwalkers
-        self._exe = fn.lower(jax.ShapeDtypeStruct((nwalkers, dim), jnp.float64)).compile()
+    def __init__(self, model: _Model, dim: int):
+        self._fn = jax.jit(jax.vmap(model.log_prob))
+        self._dim = dim
+        self._exe = {}
 
     def __call__(self, x):
         x = np.asarray(x, np.float64)
-        num = x.shape[0]
-        if num == self._size:
-            return np.asarray(self._exe(x))
-        out = np.empty(num)
-        for lo in range(0, num, self._size):
-            chunk = x[lo:lo + self._size]
-            k = chunk.shape[0]
-            if k < self._size:
-                chunk = np.concatenate([chunk, np.repeat(chunk[-1:], self._size - k, axis=0)])
-            out[lo:lo + k] = np.asarray(self._exe(chunk))[:k]
-        return out
+        exe = self._exe.get(x.shape[0])
+        if exe is None:
+            exe = self._exe[x.shape[0]] = self._fn.lower(
+                jax.ShapeDtypeStruct((x.shape[0], self._dim), jnp.float64)).compile()
+        return np.asarray(exe(x))
 
 
 class LaplaceMove(emcee.moves.MHMove):
@@ -588,9 +586,10 @@ def sample_posterior(body: RigidBody, pixels, geometry: XrayGeometry, *, sigma_p
     fit = solve_pose(body, px, geometry, mask=mask, init=init, sigma_px=sigma)
     status = int(fit.status)
     if status not in (Status.OK, Status.HIGH_RESIDUAL, Status.AMBIGUOUS):
-        raise ValueError(f"sample_posterior: no starting pose for this frame ({Status(status).name}: "
-                         f"{Status(status).message}); the posterior cannot be sampled from a "
-                         "degenerate start.")
+        code = Status(status)
+        raise ValueError(f"sample_posterior: no starting pose for this frame ({code.name}: "
+                         f"{code.message}); the posterior cannot be sampled from a degenerate "
+                         "start.")
     visible = np.all(np.isfinite(px), axis=-1)
     if mask is not None:
         visible &= np.asarray(mask, bool)
@@ -610,7 +609,7 @@ def sample_posterior(body: RigidBody, pixels, geometry: XrayGeometry, *, sigma_p
     except np.linalg.LinAlgError:
         raise ValueError("sample_posterior: the information matrix at the fitted pose is singular "
                          "(the markers do not determine the pose): degenerate start.") from None
-    log_prob = _CompiledLogProb(model, nwalkers, dim)
+    log_prob = _CompiledLogProb(model, dim)
     if index:
         g_world = np.asarray(jax.jacfwd(lambda x: _world_tangents(model, x[None])[0])(
             jnp.zeros(dim)))
@@ -665,7 +664,8 @@ def sample_posterior(body: RigidBody, pixels, geometry: XrayGeometry, *, sigma_p
     pose_samples = flat[:, :6] if not index else np.asarray(_world_tangents(model, flat))
     flat_lp = sampler.get_log_prob(discard=burn, thin=thin, flat=True)
     return Posterior(
-        reference=model.base, samples=pose_samples, log_prob=flat_lp, laplace_covariance=0.5 * (laplace_pose + laplace_pose.T),
+        reference=model.base, samples=pose_samples, log_prob=flat_lp,
+        laplace_covariance=0.5 * (laplace_pose + laplace_pose.T),
         autocorr_time=tau, acceptance_fraction=np.asarray(sampler.acceptance_fraction),
         calibration_samples=flat[:, 6:] if index else None, burn=int(burn), thin=int(thin),
         num_steps=nsteps, num_walkers=nwalkers, reliable=reliable,

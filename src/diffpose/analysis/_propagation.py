@@ -6,11 +6,11 @@ source of pose error, above all along the beam. The geometry is parametrised as 
 focal spot rad, the principal point px and the SID mm about the given geometry) with the
 calibration's covariance `Σ_θ` (`Calibration.covariance` or a `GeometryPrior`).
 
-**Linearised.** Frame by frame the estimate `ŷ(θ)` minimises `Σ_i |π_θ(P.retract(y) b_i) - m_i|²`;
-by the implicit function theorem a geometry error `δθ` moves it by
-`δy = -(J_yᵀJ_y)⁻¹ J_yᵀ J_θ δθ = D δθ`, so the calibration part of the pose covariance is
-`D Σ_θ Dᵀ` and the centroid-noise part `σ² (J_yᵀJ_y)⁻¹`; the two are independent and add. A
-calibration error is the same for every frame and every body of a view, so it is fully
+**Linearised.** Frame by frame the estimate `ŷ(θ)` minimises
+`Σ_i |π_θ(P.retract(y) b_i) - m_i|²`; by the implicit function theorem a geometry error `δθ`
+moves it by `δy = -(J_yᵀJ_y)⁻¹ J_yᵀ J_θ δθ = D δθ`, so the calibration part of the pose
+covariance is `D Σ_θ Dᵀ` and the centroid-noise part `σ² (J_yᵀJ_y)⁻¹`; they are independent
+and add. A calibration error is the same for every frame and every body of a view, so it is fully
 correlated between bodies: for joint kinematics (femur relative to tibia) the sensitivities are
 combined *before* the covariance is formed, `D_rel = G_ref D_ref + G_mov D_mov` (`G` the
 derivatives of the joint DOFs with respect to each body's pose tangent), and much of it cancels:
