@@ -12,6 +12,8 @@ Subcommands:
 - `diffpose track FRAMES --body BODY.csv [--body ...] --calibration CAL.json --initial
   INITIAL.csv --out DIR [--polarity bright|dark] [--fps F] [--moving A --reference B]`:
   the tracking loop over a radiograph sequence (`diffpose.pipeline.run_track`).
+- `diffpose design --body BODY.csv | --random N ... --out DIR`: gradient-based bead layout
+  that minimises the out-of-plane error bound (`diffpose.analysis.design_markers`).
 - `diffpose --version`.
 
 Exit codes: 0 success, 1 an error in the inputs (the message names the file and line), 2 a usage
@@ -156,6 +158,10 @@ def build_parser() -> argparse.ArgumentParser:
     trk.add_argument("--overlays", type=int, default=6, metavar="N",
                      help="number of quality-control overlay images (default: 6)")
     trk.set_defaults(func=_run_track)
+
+    from ._cli_design import add_parser as _add_design
+
+    _add_design(sub)
     return parser
 
 

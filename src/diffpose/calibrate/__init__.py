@@ -4,7 +4,10 @@ Host-side entry points (they take and return NumPy-compatible arrays and call ji
 maths): the two-plane cage ([`CalibrationCage`][diffpose.calibrate.CalibrationCage],
 [`calibrate_cage`][diffpose.calibrate.calibrate_cage]), the result
 ([`Calibration`][diffpose.calibrate.Calibration]), JSON files and 11-parameter DLT
-coefficients.
+coefficients; multi-view refinement with distortion
+([`refine_calibration`][diffpose.calibrate.refine_calibration]) and image-intensifier
+correction from a bead grid
+([`fit_intensifier_distortion`][diffpose.calibrate.fit_intensifier_distortion]).
 """
 
 from ._cage import CalibrationCage as CalibrationCage
@@ -24,3 +27,11 @@ from ._mayacam import read_mayacam as read_mayacam
 from ._mayacam import read_mayacam_parts as read_mayacam_parts
 from ._mayacam import write_mayacam as write_mayacam
 from ._result import Calibration as Calibration
+from ._intensifier import IntensifierFit as IntensifierFit
+from ._intensifier import assign_grid_indices as assign_grid_indices
+from ._intensifier import fit_intensifier_distortion as fit_intensifier_distortion
+from ._intensifier import undistort_image as undistort_image
+from ._intensifier import undistort_points as undistort_points
+from ._intensifier import undistortion_maps as undistortion_maps
+from ._multiview import MultiViewCalibration as MultiViewCalibration
+from ._multiview import refine_calibration as refine_calibration

@@ -1,7 +1,10 @@
-"""Geometry: X-ray projection, rigid poses and sparse bodies (no estimation here)."""
+"""Geometry: X-ray projection, rigid poses, sparse bodies and distortion models (no estimation
+here)."""
 
 from ._body import CoplanarMarkersWarning as CoplanarMarkersWarning
 from ._body import RigidBody as RigidBody
+from ._distortion import BrownConrady as BrownConrady
+from ._distortion import IntensifierDistortion as IntensifierDistortion
 from ._pose import Pose as Pose
 from ._xray import XrayGeometry as XrayGeometry
 from ._xray import backproject as backproject
