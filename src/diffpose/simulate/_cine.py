@@ -17,11 +17,12 @@ import numpy as np
 
 from ..geometry import Pose, RigidBody, XrayGeometry
 from ._anatomy import MU_PER_MM, knee_anatomy
+from ._imaging import ImagingParams
 from ._knee import KneeSequence, knee_flexion_sequence
 from ._phantoms import (GridPhantom, StylusPhantom, cage_scene, calibration_cage_phantom,
                         cage_view_geometry, grid_phantom, skull_phantom, stylus_phantom)
-from ._radiograph import BeadTruth, ImagingParams, SceneBody, _project, _geometry_np, \
-    render_frames
+from ._radiograph import render_frames
+from ._scene import BeadTruth, SceneBody, _geometry_np, _project
 
 
 @dataclasses.dataclass(frozen=True)

@@ -17,7 +17,7 @@ import numpy as np
 from ..calibrate import CalibrationCage
 from ..geometry import Pose, RigidBody, XrayGeometry
 from ._anatomy import MU_PER_MM, Capsule
-from ._radiograph import SceneBody
+from ._scene import SceneBody
 
 STYLUS_BALL_RADIUS_MM = 1.59 / 2.0
 """The stylus' five tungsten-carbide ball bearings are 1.59 mm (1/16 in) in diameter."""
