@@ -131,6 +131,9 @@ def test_stylus_cine_low_dose():
     assert meta["BitsStored"] == 8 and meta["NumberOfFrames"] == seq.num_frames
     assert meta["DistanceSourceToDetector"] == pytest.approx(1100.0)
     assert 650 < meta["DistanceSourceToPatient"] < 800
+    bare = cine.dicom_metadata(geometry_tags=False)
+    assert "PixelSpacing" not in bare and "DistanceSourceToDetector" not in bare
+    assert bare["FrameTime"] == meta["FrameTime"]
     # Balls stand out of the low-dose noise (bright beads): peak vs local background.
     img = cine.frames[0].astype(float)
     for u, v in np.rint(cine.truth["stylus"].centres_px[0]).astype(int):

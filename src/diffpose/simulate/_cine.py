@@ -87,12 +87,15 @@ class SimulatedCine:
             depths.append(np.ravel(_project(g, pts)[1]))
         return float(np.mean(np.concatenate(depths)))
 
-    def dicom_metadata(self) -> dict:
+    def dicom_metadata(self, *, geometry_tags: bool = True) -> dict:
         """The acquisition as DICOM attribute values (keywords of the XA / enhanced XA IODs):
         `PixelSpacing` `[row, column]` mm, `ImagerPixelSpacing` (the same: the detector
         pitch), `FrameTime` ms, `NumberOfFrames`, `Rows`, `Columns`, `BitsAllocated`,
         `BitsStored`, `HighBit`, `PhotometricInterpretation`, `DistanceSourceToDetector` mm,
-        `DistanceSourceToPatient` mm (the SOD), `CineRate` (frames/s)."""
+        `DistanceSourceToPatient` mm (the SOD), `CineRate` (frames/s).
+
+        `geometry_tags=False` leaves out the spacing and distance attributes, as many real
+        XA exports do (a reader must then report them missing, never guess them)."""
         du, dv = self.pixel_spacing_mm
         rows, cols = self.frames.shape[1:]
         bits = self.params.bit_depth
@@ -109,6 +112,10 @@ class SimulatedCine:
             "DistanceSourceToDetector": self.sid_mm,
             "DistanceSourceToPatient": self.sod_mm,
         }
+        if not geometry_tags:
+            for key in ("PixelSpacing", "ImagerPixelSpacing", "DistanceSourceToDetector",
+                        "DistanceSourceToPatient"):
+                del meta[key]
         ft = self.frame_time_s
         if ft is not None:
             meta["FrameTime"] = 1000.0 * ft
