@@ -381,3 +381,19 @@ def test_anatomy_moves_with_its_body():
     e0, e2 = (r.expected(k).astype(np.float64) for k in (0, 2))
     assert e0.min() < 0.7 * e0.max()  # the bone is there
     np.testing.assert_allclose(e2[20:140, 40:180], e0[20:140, 32:172], rtol=0.01)
+
+
+def test_sub_exposure_poses_follow_constant_angular_velocity():
+    from diffpose.simulate._scene import _so3_exp, _sub_exposure_poses
+    omega = np.array([0.3, -1.2, 0.8])  # rad/s, body frame
+    vel = np.array([10.0, -5.0, 2.0])  # mm/s
+    times = np.array([0.0, 0.04, 0.09, 0.12])  # uneven sampling
+    rot0 = _so3_exp(np.array([0.2, 0.1, -0.4]))
+    rot = np.stack([rot0 @ _so3_exp(omega * t) for t in times])
+    trans = np.array([1.0, 2.0, 700.0]) + vel * times[:, None]
+    offsets = np.array([-0.004, -0.001, 0.0, 0.002, 0.005])
+    r, t = _sub_exposure_poses(rot, trans, times, offsets)
+    for k, tk in enumerate(times):
+        for j, d in enumerate(offsets):
+            np.testing.assert_allclose(r[k, j], rot0 @ _so3_exp(omega * (tk + d)), atol=1e-12)
+            np.testing.assert_allclose(t[k, j], trans[k] + vel * d, atol=1e-9)
