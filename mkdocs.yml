@@ -18,8 +18,14 @@ nav:
   - Conventions: conventions.md
   - Core engine: core.md
   - Calibration: calibration.md
+  - Multi-view calibration and distortion: multiview.md
   - Joint refinement: joint_refinement.md
+  - Image I/O: io.md
+  - Simulation: simulation.md
+  - Detection and tracking: tracking.md
   - Smoothed tracking: smoothing.md
-  - Kinematics and the demo: kinematics.md
+  - Uncertainty and posteriors: uncertainty.md
+  - Design and error budgets: design.md
   - Benchmarks: benchmarks.md
+  - Smoothing results: smoothing_results.md
   - API reference: api.md
