@@ -93,8 +93,10 @@ class Renderer:
         params = ImagingParams() if params is None else params
         if not isinstance(params, ImagingParams):
             raise TypeError("render_frames: params must be an ImagingParams.")
-        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
-            raise TypeError(f"render_frames: seed must be a non-negative integer; got {seed!r}.")
+        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
+            raise TypeError(f"render_frames: seed must be an integer; got {seed!r}.")
+        if seed < 0:
+            raise ValueError(f"render_frames: seed must be non-negative; got {seed}.")
         items, scene_times = _as_scene(scene, params)
         counts = {b.num_frames for b in items} - {None}
         if len(counts) > 1:
@@ -123,7 +125,6 @@ class Renderer:
         bg_seed, noise_seed = ss_seed.spawn(2)
         self._noise_seeds = np.random.default_rng(noise_seed).integers(
             0, 2 ** 31 - 1, size=num_frames)
-        self._noise_rng_seed = noise_seed
 
         # Bead table over all bodies.
         self._body_slices, start = {}, 0
@@ -184,9 +185,9 @@ class Renderer:
         if params.background == "flat":
             self._neg_static = np.zeros(self.shape, np.float32)
         else:
-            self._neg_static = -static_background(self.shape, bg_rng,
-                                             strength=params.background_strength,
-                                             texture_sd=params.texture_sd)
+            self._neg_static = -static_background(
+                self.shape, bg_rng, strength=params.background_strength,
+                texture_sd=params.texture_sd)
         self._moving = []
         if params.background == "anatomy":
             for (r, t), b in zip(poses, items):

@@ -92,7 +92,8 @@ class BeadTruth:
     Attributes:
         centres_px: `(T,n,2)` projected bead centres at the frame times (distorted where the
             imaging has an intensifier distortion), pixels `(u, v)`.
-        radius_px: `(T,n)` projected (magnified) bead radius, pixels.
+        radius_px: `(T,n)` projected (magnified) bead radius `r f / z`, pixels (before any
+            intensifier distortion, which locally stretches it by a few percent).
         visible: `(T,n)` the whole bead disc lies on the detector (and inside the circular
             field), in front of the source, and no occluder covers any part of it.
         overlapped: `(T,n)` the bead's disc touches another (non-occluder) bead's disc.
