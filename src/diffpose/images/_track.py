@@ -26,7 +26,7 @@ import numpy as np
 
 from ..estimate import Status, initial_pose, solve_sequence
 from ..geometry import Pose, RigidBody, XrayGeometry
-from ._detect import DetectionParams, detect_blobs, detect_markers
+from ._detect import DetectionParams, Detections, detect_blobs, detect_markers
 from ._step import FrameSolver
 
 __all__ = ["TrackStatus", "TrackingParams", "Track", "track"]
@@ -383,6 +383,26 @@ class _Tracker:
         return detect_markers(img, pred_px, radius, params=dp, previous_area_px=st.area,
                               previous_intensity=st.intensity)
 
+    def detect_all(self, img, states, preds, radii):
+        """One `detect_markers` call for the beads of every body (one mosaic, one filter and
+        one labelling for the frame; no blob is given to two bodies), split back per body."""
+        dp = self.params.detection
+        sizes = [st.n for st in states]
+        det = detect_markers(
+            img, np.concatenate([preds[st.name] for st in states]),
+            np.concatenate([radii[st.name] for st in states]), params=dp,
+            previous_area_px=np.concatenate([st.area for st in states]),
+            previous_intensity=np.concatenate([st.intensity for st in states]))
+        out, k = {}, 0
+        for st, n in zip(states, sizes):
+            sl = slice(k, k + n)
+            out[st.name] = Detections(
+                centroids_px=det.centroids_px[sl], found=det.found[sl], area_px=det.area_px[sl],
+                mean_intensity=det.mean_intensity[sl], score=det.score[sl],
+                num_candidates=det.num_candidates[sl], reason=det.reason[sl])
+            k += n
+        return out
+
     def register(self, sts, q0, t0, pixels):
         """Solve all given bodies from their inits; returns per-body results."""
         b, nmax = self.solver.shape
@@ -582,14 +602,13 @@ class _Tracker:
 
     def frame(self, img, f, states):
         p = self.params
-        preds, q0, t0, dets, radii = {}, {}, {}, {}, {}
+        preds, q0, t0, radii = {}, {}, {}, {}
         for st in states:
             x, q, t = self.predict(st, f)
             pred, depth = self.to_image(x)
-            radius = self.radius_px(st, depth)
-            det = self.detect(img, st, pred, radius)
             preds[st.name], q0[st.name], t0[st.name] = pred, q, t
-            dets[st.name], radii[st.name] = det, radius
+            radii[st.name] = self.radius_px(st, depth)
+        dets = self.detect_all(img, states, preds, radii)
         res = self.register(states, q0, t0, {k: d.centroids_px for k, d in dets.items()})
         blobs = None
         for st in states:
