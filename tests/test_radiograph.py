@@ -397,3 +397,20 @@ def test_sub_exposure_poses_follow_constant_angular_velocity():
         for j, d in enumerate(offsets):
             np.testing.assert_allclose(r[k, j], rot0 @ _so3_exp(omega * (tk + d)), atol=1e-12)
             np.testing.assert_allclose(t[k, j], trans[k] + vel * d, atol=1e-9)
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(k1=st.floats(-0.1, 0.1), k2=st.floats(-0.05, 0.05), s=st.floats(-0.1, 0.1),
+       seed=st.integers(0, 2 ** 16))
+def test_distortion_round_trip_property(k1, k2, s, seed):
+    # points within the normalising radius, where the model is monotonic for these ranges
+    dist = IntensifierDistortion((255.5, 191.5), 256.0, k1, k2, s)
+    rng = np.random.default_rng(seed)
+    ang, rad = rng.uniform(0, 2 * np.pi, 64), 230.0 * np.sqrt(rng.uniform(0, 1, 64))
+    p = np.array(dist.centre_px) + rad[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
+    np.testing.assert_allclose(dist.undistort(dist.distort(p)), p, atol=1e-7)
+    np.testing.assert_allclose(dist.distort(dist.undistort(p)), p, atol=1e-7)
