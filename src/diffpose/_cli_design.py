@@ -23,6 +23,10 @@ import math
 import os
 import sys
 
+from .io._tables import number as _finite
+from .io._tables import read_markers_csv
+from .io._tables import rows as _rows
+
 KNEE_SID_MM = 1100.0
 KNEE_PIXEL_MM = 0.2
 KNEE_SHAPE = (1000, 1000)
@@ -101,63 +105,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def _rows(path):
-    """Non-blank, non-comment CSV rows `(line_no, cells)`."""
-    with open(path, newline="", encoding="utf-8-sig") as f:
-        lines = [(no, line) for no, line in enumerate(f, start=1)
-                 if line.strip() and not line.lstrip().startswith("#")]
-    if not lines:
-        raise ValueError(f"{path}: the file is empty.")
-    try:
-        table = list(csv.reader([line for _, line in lines], skipinitialspace=True))
-    except csv.Error as err:
-        raise ValueError(f"{path}: not a valid CSV file ({err}).") from None
-    return [(no, [c.strip() for c in cells]) for (no, _), cells in zip(lines, table, strict=True)]
-
-
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
-
-
-def _finite(path, no, name, text) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise ValueError(f"{path}: line {no}: {name} = {text!r} is not a number.") from None
-    if not math.isfinite(value):
-        raise ValueError(f"{path}: line {no}: {name} = {text!r} must be finite.")
-    return value
-
-
 def read_body_csv(path):
-    """`(n, 3)` bead positions (mm) from a CSV with x,y,z per row; the header is optional."""
-    import numpy as np
-
-    rows = _rows(path)
-    cols = [0, 1, 2]
-    no0, first = rows[0]
-    if not all(_is_number(c) for c in first[:3]) or len(first) < 3:
-        header = [h.lower() for h in first]
-        for names in (("x_mm", "y_mm", "z_mm"), ("x", "y", "z")):
-            if all(n in header for n in names):
-                cols = [header.index(n) for n in names]
-                break
-        else:
-            raise ValueError(f"{path}: line {no0}: expected a header naming x_mm,y_mm,z_mm (or "
-                             "x,y,z), or three numbers per row.")
-        rows = rows[1:]
-    if not rows:
-        raise ValueError(f"{path}: no bead rows.")
-    out = []
-    for no, cells in rows:
-        if len(cells) <= max(cols):
-            raise ValueError(f"{path}: line {no}: expected x,y,z; got {len(cells)} field(s).")
-        out.append([_finite(path, no, "xyz"[k], cells[c]) for k, c in enumerate(cols)])
-    return np.array(out, dtype=np.float64)
+    """`(n, 3)` bead positions (mm) from a CSV with x,y,z per row; the header is optional
+    (the format of `diffpose.io._tables.read_markers_csv`; any layout, even a degenerate
+    start, is accepted here: `design_markers` checks it)."""
+    return read_markers_csv(path)[0]
 
 
 def read_poses_csv(path, body: str | None = None):

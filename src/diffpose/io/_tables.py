@@ -17,7 +17,8 @@ import numpy as np
 
 from ..geometry import RigidBody
 
-__all__ = ["read_body_csv", "read_initial_csv", "write_track_csv"]
+__all__ = ["read_body_csv", "read_initial_csv", "read_markers_csv", "rows", "number",
+           "write_body_csv", "write_initial_csv", "write_track_csv"]
 
 
 def _rows(path):
@@ -37,6 +38,18 @@ def _rows(path):
     except csv.Error as err:
         raise ValueError(f"{path}: not a valid CSV file ({err}).") from None
     return path, [no for no, _ in lines], [[c.strip() for c in row] for row in table]
+
+
+def rows(path):
+    """`[(line_no, [cells])]` of a CSV file (blank and `#` lines skipped, cells stripped);
+    a ValueError naming the file when it cannot be read."""
+    path, nos, table = _rows(path)
+    return list(zip(nos, table))
+
+
+def number(path, no, column, text) -> float:
+    """`float(text)`, or a ValueError naming the file, line and column."""
+    return _number(path, no, column, text)
 
 
 def _number(path, no, column, text, *, allow_missing=False):
@@ -59,17 +72,16 @@ def _is_number(text):
         return False
 
 
-def read_body_csv(path, *, name: str | None = None, radius_mm=None) -> RigidBody:
-    """A `RigidBody` from a CSV of bead centres in the body frame (mm).
+def read_markers_csv(path):
+    """Bead centres `(n, 3)` (mm) and radii `(n,)` or None from a CSV.
 
-    Columns `x_mm, y_mm, z_mm` (or `x, y, z`), optionally `radius_mm` (per bead) and `label`;
-    without a header the first three columns are x, y, z. The body's name is `name`, else the
-    file's stem. `radius_mm` (scalar) overrides the file's radii; with neither, 0.5 mm (1 mm
-    tantalum beads).
+    Columns `x_mm, y_mm, z_mm` (or `x, y, z`), optionally `radius_mm`; without a header the
+    first three columns are x, y, z and an optional fourth the radius. No check of the layout
+    (see `read_body_csv` for a validated `RigidBody`).
     """
     path, nos, table = _rows(path)
     header = [h.lower() for h in table[0]]
-    if all(_is_number(h) for h in header[:3]) and len(header) >= 3:
+    if len(header) >= 3 and all(_is_number(h) for h in header[:3]):
         cols = {"x": 0, "y": 1, "z": 2}
         r_col = 3 if len(header) >= 4 and _is_number(header[3]) else None
         data = list(zip(nos, table))
@@ -78,7 +90,7 @@ def read_body_csv(path, *, name: str | None = None, radius_mm=None) -> RigidBody
         for axis in ("x", "y", "z"):
             for key in (f"{axis}_mm", axis):
                 if key in header:
-                    cols[axis] = header.index(key)
+                    cols[key] = header.index(key)
                     break
             else:
                 raise ValueError(f"{path}: line {nos[0]}: no column {axis}_mm (or {axis}); the "
@@ -88,23 +100,36 @@ def read_body_csv(path, *, name: str | None = None, radius_mm=None) -> RigidBody
     if not data:
         raise ValueError(f"{path}: no bead rows.")
     pts, radii = [], []
+    need = max(cols.values()) + 1
     for no, row in data:
-        need = max(cols.values()) + 1
         if len(row) < need:
-            raise ValueError(f"{path}: line {no}: expected at least {need} columns; got "
-                             f"{len(row)}.")
-        pts.append([_number(path, no, f"{a}_mm", row[i]) for a, i in cols.items()])
+            raise ValueError(f"{path}: line {no}: expected at least {need} columns (x, y, z); "
+                             f"got {len(row)}.")
+        pts.append([_number(path, no, key, row[i]) for key, i in cols.items()])
         if r_col is not None and r_col < len(row) and row[r_col] != "":
             r = _number(path, no, "radius_mm", row[r_col])
             if r <= 0:
                 raise ValueError(f"{path}: line {no}: radius_mm must be positive.")
             radii.append(r)
+    if radii and len(radii) != len(pts):
+        raise ValueError(f"{path}: radius_mm is given for some beads but not all.")
+    return np.asarray(pts, dtype=np.float64), (np.asarray(radii) if radii else None)
+
+
+def read_body_csv(path, *, name: str | None = None, radius_mm=None) -> RigidBody:
+    """A `RigidBody` from a CSV of bead centres in the body frame (mm).
+
+    Columns `x_mm, y_mm, z_mm` (or `x, y, z`), optionally `radius_mm` (per bead) and `label`;
+    without a header the first three columns are x, y, z. The body's name is `name`, else the
+    file's stem. `radius_mm` (scalar) overrides the file's radii; with neither, 0.5 mm (1 mm
+    tantalum beads).
+    """
+    pts, radii = read_markers_csv(path)
+    path = os.fspath(path)
     if radius_mm is not None:
         radius = float(radius_mm)
-    elif radii and len(radii) == len(pts):
-        radius = np.asarray(radii)
-    elif radii:
-        raise ValueError(f"{path}: radius_mm is given for some beads but not all.")
+    elif radii is not None:
+        radius = radii
     else:
         radius = 0.5
     if len(pts) < 4:
@@ -112,7 +137,7 @@ def read_body_csv(path, *, name: str | None = None, radius_mm=None) -> RigidBody
                          f"{len(pts)}.")
     body_name = name if name else os.path.splitext(os.path.basename(path))[0]
     try:
-        return RigidBody(np.asarray(pts), radius, name=body_name)
+        return RigidBody(pts, radius, name=body_name)
     except ValueError as err:
         raise ValueError(f"{path}: {err}") from None
 
