@@ -414,3 +414,31 @@ def test_distortion_round_trip_property(k1, k2, s, seed):
     p = np.array(dist.centre_px) + rad[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
     np.testing.assert_allclose(dist.undistort(dist.distort(p)), p, atol=1e-7)
     np.testing.assert_allclose(dist.distort(dist.undistort(p)), p, atol=1e-7)
+
+
+def test_calibration_distortion_model_renders_the_same():
+    # The renderer accepts the calibration's model (diffpose.geometry.IntensifierDistortion);
+    # `to_model` gives the same map, so both render the same frame and truth.
+    mine = IntensifierDistortion.typical((200, 240), k1=0.05, k2=0.01, s_rad=0.03)
+    model = mine.to_model()
+    assert isinstance(model, dp.IntensifierDistortion)
+    p = np.random.default_rng(1).uniform([10, 10], [230, 190], (50, 2))
+    np.testing.assert_allclose(np.asarray(model.distort(p)), mine.distort(p), atol=1e-9)
+    scene = [single_bead((200.3, 40.8), name="a"), single_bead((90.2, 120.6), name="b")]
+    base = dataclasses.replace(CLEAN, background="texture", polarity="dark")
+    r1 = Renderer(GEOM, scene, dataclasses.replace(base, distortion=mine))
+    r2 = Renderer(GEOM, scene, dataclasses.replace(base, distortion=model))
+    for name in ("a", "b"):
+        np.testing.assert_allclose(r2.truth[name].centres_px, r1.truth[name].centres_px,
+                                   atol=1e-8)
+    # (patch sizes differ with the models' stretch bounds: the quadratic inverse is fitted
+    # over different areas, a < 1 % difference at the bead edges)
+    e1, e2 = r1.expected(0).astype(float), r2.expected(0).astype(float)
+    np.testing.assert_allclose(e2, e1, rtol=1e-2)
+    for name in ("a", "b"):
+        u, v = np.rint(r1.truth[name].centres_px[0, 0]).astype(int)
+        w1, w2 = (1 - e[v - 8:v + 9, u - 8:u + 9] / e[v - 8:v + 9, u - 8:u + 9].max()
+                  for e in (e1, e2))
+        np.testing.assert_allclose(centroid(w2), centroid(w1), atol=0.005)
+    with pytest.raises(TypeError, match="distortion"):
+        ImagingParams(distortion="pincushion")

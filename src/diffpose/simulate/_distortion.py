@@ -89,6 +89,20 @@ class IntensifierDistortion:
     def is_identity(self) -> bool:
         return self.k1 == 0.0 and self.k2 == 0.0 and self.s_rad == 0.0
 
+    @property
+    def stretch(self) -> float:
+        """A bound on the local magnification of the map near the field (for patch sizes)."""
+        return 1.0 + abs(self.k1) + abs(self.k2)
+
+    def to_model(self):
+        """The same distortion as a `diffpose.geometry.IntensifierDistortion` (radial
+        `k = (k1, k2)`, S-distortion `s = (0, s_rad)`: θ = s_rad ρ²), the model the
+        calibration code fits; `distort` agrees to rounding."""
+        from ..geometry import IntensifierDistortion as Model
+
+        return Model(np.asarray(self.centre_px), self.radius_px, k=(self.k1, self.k2),
+                     s=(0.0, self.s_rad))
+
     def _factors(self, rho2):
         scale = 1.0 + self.k1 * rho2 + self.k2 * rho2 * rho2
         phi = self.s_rad * rho2
@@ -172,3 +186,78 @@ def _remap_maps(dist: IntensifierDistortion, shape: tuple[int, int]):
     map_u.setflags(write=False)
     map_v.setflags(write=False)
     return map_u, map_v
+
+
+class _ModelMap:
+    """Host-side adapter of a pixel-to-pixel distortion model (e.g.
+    `diffpose.geometry.IntensifierDistortion`) to what the renderer needs: NumPy `distort`,
+    `undistort` (fixed-point iteration on the model's own `distort`, no recompilation per
+    shape), cached `remap_maps` and a bound on its local stretch."""
+
+    def __init__(self, model):
+        self.model = model
+        c = np.asarray(model.centre_px, dtype=np.float64)
+        r0 = float(np.asarray(model.radius_px))
+        self.centre_px = (float(c[0]), float(c[1]))
+        self.radius_px = r0
+        ang = np.linspace(0.0, 2.0 * np.pi, 64, endpoint=False)
+        ring = c + 1.5 * r0 * np.stack([np.cos(ang), np.sin(ang)], 1)
+        moved = np.linalg.norm(self.distort(ring) - c, axis=1) / (1.5 * r0)
+        self.stretch = float(np.max(np.abs(moved - 1.0))) + 1.0
+        self.is_identity = bool(np.allclose(self.distort(ring), ring, atol=1e-12))
+        self._maps = {}
+
+    def distort(self, points_px) -> np.ndarray:
+        p = _points(points_px)
+        return np.asarray(self.model.distort(p), dtype=np.float64)
+
+    def undistort(self, points_px, *, max_iterations: int = 200, tol_px: float = 1e-9
+                  ) -> np.ndarray:
+        q = _points(points_px)
+        p = q.copy()
+        for _ in range(max_iterations):
+            step = q - self.distort(p)
+            p = p + step
+            if step.size == 0 or np.max(np.abs(step)) < tol_px:
+                return p
+        raise RuntimeError("undistort did not converge: the distortion model is too strong "
+                           "for these points (is it monotonic there?).")
+
+    def remap_maps(self, shape) -> tuple[np.ndarray, np.ndarray]:
+        shape = _shape(shape)
+        if shape not in self._maps:
+            rows, cols = shape
+            uu, vv = np.meshgrid(np.arange(cols, dtype=np.float64),
+                                 np.arange(rows, dtype=np.float64))
+            grid = np.stack([uu, vv], -1)
+            try:  # the model's own (jitted, vectorised) inverse, once per shape
+                ideal = np.asarray(self.model.undistort(grid), dtype=np.float64)
+                if not np.all(np.isfinite(ideal)):
+                    raise FloatingPointError
+            except (AttributeError, TypeError, FloatingPointError):
+                ideal = self.undistort(grid)
+            maps = tuple(np.ascontiguousarray(ideal[..., i], dtype=np.float32) for i in (0, 1))
+            for m in maps:
+                m.setflags(write=False)
+            self._maps[shape] = maps
+        return self._maps[shape]
+
+
+def as_distortion_map(distortion):
+    """The renderer's view of `ImagingParams.distortion` (`None`, an `IntensifierDistortion`
+    of this module, or a pixel-to-pixel model such as `diffpose.geometry.IntensifierDistortion`);
+    `None` for no (or an identity) distortion."""
+    if distortion is None:
+        return None
+    if isinstance(distortion, IntensifierDistortion):
+        return None if distortion.is_identity else distortion
+    out = _ModelMap(distortion)
+    return None if out.is_identity else out
+
+
+def is_pixel_distortion_model(obj) -> bool:
+    """A model the renderer accepts besides `IntensifierDistortion`: pixel-to-pixel `distort`
+    and `undistort`, `centre_px` and `radius_px` (like `diffpose.geometry.IntensifierDistortion`)."""
+    return (getattr(obj, "coordinates", None) == "pixels" and callable(getattr(obj, "distort", None))
+            and callable(getattr(obj, "undistort", None)) and hasattr(obj, "centre_px")
+            and hasattr(obj, "radius_px"))

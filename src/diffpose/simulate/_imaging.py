@@ -13,7 +13,7 @@ import numbers
 import numpy as np
 
 from ._anatomy import MU_PER_MM
-from ._distortion import IntensifierDistortion
+from ._distortion import IntensifierDistortion, is_pixel_distortion_model
 
 _BIT_DEPTHS = (8, 10, 12, 16)
 
@@ -69,7 +69,9 @@ class ImagingParams:
             the whole rectangular detector.
         field_centre_px: `(u, v)` centre of the circular field; default the image centre.
         outside_level: pixel value outside the circular field, as a fraction of full scale.
-        distortion: an `IntensifierDistortion` or `None`.
+        distortion: `None`, an `IntensifierDistortion` (this package's pincushion + S map) or
+            a pixel-to-pixel model such as `diffpose.geometry.IntensifierDistortion` (the
+            model the calibration fits), so simulated and fitted distortions can be compared.
         response: `"log"` (default: pixel ∝ `ln(I0 / I) + log_offset`, the
             flat-field-corrected line integral, full scale at `log_range`; what flat panels
             display) or `"linear"`
@@ -153,10 +155,13 @@ class ImagingParams:
                 raise ValueError("ImagingParams: field_centre_px must be (u, v).")
             for x in c:
                 _real(x, "field_centre_px")
-        if self.distortion is not None and not isinstance(self.distortion,
-                                                          IntensifierDistortion):
-            raise TypeError("ImagingParams: distortion must be an IntensifierDistortion or "
-                            "None.")
+        if self.distortion is not None and not (
+                isinstance(self.distortion, IntensifierDistortion)
+                or is_pixel_distortion_model(self.distortion)):
+            raise TypeError("ImagingParams: distortion must be None, a "
+                            "diffpose.simulate IntensifierDistortion or a pixel-to-pixel model "
+                            "such as diffpose.geometry.IntensifierDistortion; got "
+                            f"{type(self.distortion).__name__}.")
 
     # --- presets ------------------------------------------------------------------------------
     @classmethod

@@ -53,6 +53,7 @@ import numpy as np
 
 from ..geometry import XrayGeometry
 from ._anatomy import capsule_image, fit_affine, static_background
+from ._distortion import as_distortion_map
 from ._imaging import ImagingParams as ImagingParams
 from ._scene import BeadTruth as BeadTruth
 from ._scene import SceneBody as SceneBody
@@ -158,7 +159,8 @@ class Renderer:
             sub.append(np.einsum("tsij,nj->tsni", rr, b.markers_mm) + tt[:, :, None])
         self._sub_centres = np.concatenate(sub, axis=2)  # (T, S, K, 3)
         self._depth_ok = z > 1e-6
-        self._truth_uv = uv if params.distortion is None else params.distortion.distort(uv)
+        self._dist = as_distortion_map(params.distortion)
+        self._truth_uv = uv if self._dist is None else self._dist.distort(uv)
         self._radius_px = rad_px
         self.truth = self._make_truth()
 
@@ -287,8 +289,8 @@ class Renderer:
                                                           interpolation=cv2.INTER_LINEAR))
         else:
             a = self._neg_static.copy()
-        if self.params.distortion is not None and not self.params.distortion.is_identity:
-            mu, mv = self.params.distortion.remap_maps(self.shape)
+        if self._dist is not None:
+            mu, mv = self._dist.remap_maps(self.shape)
             a = cv2.remap(a, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         self._add_beads(a, k)
         return a
@@ -299,13 +301,12 @@ class Renderer:
         centres = self._sub_centres[k]  # (S, K, 3)
         uv_s, z_s = _project(g, centres)
         ok = np.all(z_s > 1e-6, axis=0)
-        dist = p.distortion if (p.distortion is not None
-                                and not p.distortion.is_identity) else None
+        dist = self._dist
         if dist is not None:
             uv_s = dist.distort(uv_s)
         mid = self._truth_uv[k]
         r_px = self._radius_px[k]
-        pad = 1.0 if dist is None else 1.0 + abs(dist.k1) + abs(dist.k2) + 0.05
+        pad = 1.0 if dist is None else dist.stretch + 0.05
         spread = np.max(np.linalg.norm(uv_s - mid[None], axis=-1), axis=0)
         half = np.ceil(r_px * pad * 1.05 + spread + 4.0 * p.psf_sigma_px + 1.5)
         centre_px = np.rint(mid)
