@@ -21,6 +21,7 @@ from .analysis import relative_pose as relative_pose
 from .analysis import rotation_from_cardan as rotation_from_cardan
 from .calibrate import Calibration as Calibration
 from .calibrate import CalibrationCage as CalibrationCage
+from .calibrate import calibrate_from_image as calibrate_from_image
 from .calibrate import IntensifierFit as IntensifierFit
 from .calibrate import MultiViewCalibration as MultiViewCalibration
 from .calibrate import fit_intensifier_distortion as fit_intensifier_distortion

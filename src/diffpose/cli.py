@@ -4,7 +4,8 @@ Subcommands:
 
 - `diffpose demo [--out DIR] [--cycles N] [--seed S] [--dose PHOTONS]`: the built-in knee
   demonstration (`diffpose.demo.run_demo`): simulated DICOM cine → tracking → kinematics.
-- `diffpose calibrate --cage CAGE.csv --pixels PIXELS.csv --out CAL.json [--pixel-spacing DU [DV]]
+- `diffpose calibrate --cage CAGE.csv --pixels PIXELS.csv [--image IMAGE] --out CAL.json
+  [--pixel-spacing DU [DV]]
   [--shape ROWS COLS] [--mayacam CAM.txt] [--dlt DLT.csv [--dlt-origin ORIGIN]]
   [--reject-outliers] [--free-aspect]`: cage calibration from bead positions and their measured
   pixels (`diffpose.calibrate.calibrate_cage`); prints the report and writes the JSON
@@ -120,6 +121,16 @@ def build_parser() -> argparse.ArgumentParser:
                      help="refit once without the beads flagged as outliers")
     cal.add_argument("--free-aspect", action="store_true",
                      help="also estimate the pixel aspect (dv, with du fixed)")
+    cal.add_argument("--image", default=None, metavar="IMAGE",
+                     help="a radiograph of the cage (DICOM/PNG/TIFF; the first frame): PIXELS.csv "
+                     "then holds approximate clicks for a few beads (at least 4 fiducial and 2 "
+                     "control; others empty) and every bead is detected around its predicted "
+                     "position (the image's size and, unless --pixel-spacing, its spacing tag "
+                     "are used)")
+    cal.add_argument("--polarity", choices=("bright", "dark"), default="bright",
+                     help="with --image: beads brighter (default) or darker than the background")
+    cal.add_argument("--bead-radius", type=_positive_float, default=0.5, metavar="MM",
+                     help="with --image: cage bead radius in mm (default 0.5)")
     cal.set_defaults(func=_run_calibrate)
 
     trk = sub.add_parser(
@@ -277,15 +288,35 @@ def _run_calibrate(args) -> int:
         cage = CalibrationCage(fid, ctl)
     except ValueError as err:
         raise ValueError(f"{args.cage}: {err}") from None
-    try:
-        cal = calibrate_cage(cage, pixels[is_fid], pixels[~is_fid],
-                             pixel_spacing_mm=spacing,
-                             shape=None if args.shape is None else tuple(args.shape),
-                             free=("aspect",) if args.free_aspect else (),
-                             reject_outliers=args.reject_outliers)
-    except ValueError as err:
-        raise ValueError(f"{args.cage} with {args.pixels}: {err}") from None
-    print(cal.report())
+    if args.image is not None:
+        from .calibrate import calibrate_from_image
+        from .images import DetectionParams
+        from .io import read_radiographs
+
+        rad = read_radiographs(args.image)
+        if spacing is None and rad.pixel_spacing_mm is not None:
+            spacing = rad.pixel_spacing_mm
+            print(f"pixel spacing {spacing} mm from {rad.pixel_spacing_source}")
+        try:
+            res = calibrate_from_image(np.asarray(rad.frames[0]), cage, pixels[is_fid],
+                                       pixels[~is_fid], bead_radius_mm=args.bead_radius,
+                                       pixel_spacing_mm=spacing,
+                                       detection=DetectionParams(polarity=args.polarity),
+                                       free=("aspect",) if args.free_aspect else ())
+        except ValueError as err:
+            raise ValueError(f"{args.image} with {args.pixels}: {err}") from None
+        cal = res.calibration
+        print(res.report())
+    else:
+        try:
+            cal = calibrate_cage(cage, pixels[is_fid], pixels[~is_fid],
+                                 pixel_spacing_mm=spacing,
+                                 shape=None if args.shape is None else tuple(args.shape),
+                                 free=("aspect",) if args.free_aspect else (),
+                                 reject_outliers=args.reject_outliers)
+        except ValueError as err:
+            raise ValueError(f"{args.cage} with {args.pixels}: {err}") from None
+        print(cal.report())
     save_calibration(args.out, cal)
     print(f"wrote {args.out}")
     if args.mayacam:

@@ -35,3 +35,5 @@ from ._intensifier import undistort_points as undistort_points
 from ._intensifier import undistortion_maps as undistortion_maps
 from ._multiview import MultiViewCalibration as MultiViewCalibration
 from ._multiview import refine_calibration as refine_calibration
+from ._from_image import ImageCalibration as ImageCalibration
+from ._from_image import calibrate_from_image as calibrate_from_image
