@@ -149,7 +149,7 @@ def test_knee_cine_occlusion():
     params = ImagingParams.flat_panel()
     cine = simulate_knee_cine(seq, params, occlusion=True, occluded_bead=2)
     hidden = np.flatnonzero(~cine.truth["femur"].visible[:, 2])
-    assert 2 <= hidden.size <= 8
+    assert hidden.size == 4
     np.testing.assert_array_equal(np.diff(hidden), 1)  # one contiguous gap
     assert cine.truth["tibia"].visible.all()
     # The hidden bead is swamped by the dense ball: no bead peak above the shadow.

@@ -140,8 +140,10 @@ def knee_occluder(seq: KneeSequence, bead: int = 0, num_frames: int = 4, *,
 
     It sits on the projection line of that bead at the frame where the bead moves fastest (in
     the image) in the first half of the sequence, `depth_mm` from the source; its radius makes
-    the bead's disc touch the ball's shadow for `num_frames` consecutive frames. Name
-    `"occluder"`; it is an occluder (`BeadTruth.visible` is False behind it).
+    the bead's disc touch the ball's shadow for `num_frames` consecutive frames of that pass.
+    (A periodic motion brings the bead back behind it on later passes, e.g. on the way back
+    and in every cycle.) Name `"occluder"`; it is an occluder (`BeadTruth.visible` is False
+    behind it).
     """
     if not isinstance(seq, KneeSequence):
         raise TypeError("knee_occluder: seq must be a KneeSequence.")
@@ -157,19 +159,23 @@ def knee_occluder(seq: KneeSequence, bead: int = 0, num_frames: int = 4, *,
     if t_count < 3:
         raise ValueError("knee_occluder: the sequence needs at least 3 frames.")
     g = _geometry_np(seq.geometry)
-    uv = seq.femur_px_true[:, bead]
+    world_t = np.asarray(seq.femur_pose.apply(seq.femur.markers_mm))[:, bead]  # (T, 3)
+    uv, z = _project(g, world_t)
     speed = np.linalg.norm(np.diff(uv, axis=0), axis=-1)  # px per frame
     half = max(2, t_count // 2)
     m = int(np.argmax(speed[:half - 1])) + 1 if half > 2 else 1
-    v = 0.5 * (speed[m - 1] + speed[min(m, speed.size - 1)])
-    world = np.asarray(seq.femur_pose[m].apply(seq.femur.markers_mm[bead]))
-    direction = world - g["source"]
-    depth = float(direction @ g["frame"][2])
-    centre = g["source"] + direction * (float(depth_mm) / depth)
-    r_bead_px = float(seq.femur.radius_mm[bead]) * g["focal_px"] / depth
-    # touching while |offset| < R + r: a chord of 2 (R + r) = num_frames · speed through the
-    # centre; at least a 1.5-bead-radius shadow.
-    r_px = max(0.5 * num_frames * v - r_bead_px, 1.5 * r_bead_px)
+    direction = world_t[m] - g["source"]
+    centre = g["source"] + direction * (float(depth_mm) / float(z[m]))
+    # The ball's shadow is centred on the bead's image at frame m; the bead counts as hidden
+    # while its disc touches the shadow, |uv_t − uv_m| − r_t < R. R is set midway between the
+    # num_frames-th and the next smallest such gap in this pass of the bead.
+    gap = np.linalg.norm(uv - uv[m], axis=-1) - float(seq.femur.radius_mm[bead]) * \
+        g["focal_px"] / z
+    lo, hi = max(0, m - 2 * num_frames), min(t_count, m + 2 * num_frames + 1)
+    order = np.sort(gap[lo:hi])
+    n = min(int(num_frames), order.size)
+    nxt = order[n] if n < order.size else order[n - 1] + 1.0
+    r_px = max(0.5 * (order[n - 1] + nxt), 0.5)
     radius_mm = r_px * float(depth_mm) / g["focal_px"]
     return SceneBody("occluder", centre[None], radius_mm, Pose.identity(),
                      mu_per_mm=MU_PER_MM["stainless_steel"], occluder=True)
