@@ -30,6 +30,7 @@ from ._result import Calibration as Calibration
 from ._intensifier import IntensifierFit as IntensifierFit
 from ._intensifier import assign_grid_indices as assign_grid_indices
 from ._intensifier import fit_intensifier_distortion as fit_intensifier_distortion
+from ._intensifier import fit_intensifier_from_image as fit_intensifier_from_image
 from ._intensifier import undistort_image as undistort_image
 from ._intensifier import undistort_points as undistort_points
 from ._intensifier import undistortion_maps as undistortion_maps

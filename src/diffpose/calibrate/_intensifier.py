@@ -427,3 +427,34 @@ def undistort_image(model: IntensifierDistortion, image, *, interpolation=cv2.IN
     m1, m2 = undistortion_maps(model, img.shape[:2])
     return cv2.remap(img, m1, m2, interpolation, borderMode=cv2.BORDER_CONSTANT,
                      borderValue=border_value)
+
+
+def fit_intensifier_from_image(image, spacing_mm, radius_px: float, *, polarity: str = "dark",
+                               field_mask=None, detection=None, **fit_kwargs) -> IntensifierFit:
+    """Fit the intensifier distortion from a radiograph of a regular bead grid.
+
+    The beads are found by full-frame detection (`diffpose.images.detect_blobs`, the thesis'
+    LoG with windowed measurement), indexed by the lattice walk of `assign_grid_indices`, and
+    passed to `fit_intensifier_distortion` (`fit_kwargs`: model structure, centre, outliers).
+
+    Arguments:
+        image: `(H, W)` grid radiograph.
+        spacing_mm: the grid pitch, mm (scalar or `(su, sv)`).
+        radius_px: the beads' projected radius, pixels.
+        polarity: "dark" (raw intensifier video, default) or "bright".
+        field_mask: optional `(H, W)` bool, True inside the circular field (keeps its edge
+            from being taken for beads).
+        detection: `DetectionParams` overriding `polarity`.
+    """
+    from ..images import DetectionParams, detect_blobs
+
+    params = DetectionParams(polarity=polarity) if detection is None else detection
+    blobs = detect_blobs(image, radius_px, params=params, mask=field_mask, max_blobs=5000)
+    if len(blobs) < 9:
+        raise ValueError(f"fit_intensifier_from_image: only {len(blobs)} beads found in the "
+                         f"image; check radius_px ({radius_px}) and the polarity "
+                         f"('{params.polarity}').")
+    idx = assign_grid_indices(blobs)
+    ok = idx[:, 0] > -(2**31)
+    return fit_intensifier_distortion(blobs[ok], spacing_mm=spacing_mm, indices=idx[ok],
+                                      **fit_kwargs)
