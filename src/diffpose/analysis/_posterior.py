@@ -384,12 +384,17 @@ class _CompiledLogProb:
         self._dim = dim
         self._exe = {}
 
-    def __call__(self, x):
-        x = np.asarray(x, np.float64)
-        exe = self._exe.get(x.shape[0])
+    def compile(self, size: int):
+        """The executable for `size` walkers (compiled on first request)."""
+        exe = self._exe.get(size)
         if exe is None:
-            exe = self._exe[x.shape[0]] = self._fn.lower(
-                jax.ShapeDtypeStruct((x.shape[0], self._dim), jnp.float64)).compile()
+            exe = self._exe[size] = self._fn.lower(
+                jax.ShapeDtypeStruct((size, self._dim), jnp.float64)).compile()
+        return exe
+
+    def __call__(self, x):
+        x = np.ascontiguousarray(x, np.float64)  # a strided array takes a slow transfer path
+        exe = self._exe.get(x.shape[0]) or self.compile(x.shape[0])
         return np.asarray(exe(x))
 
 
@@ -620,9 +625,10 @@ def sample_posterior(body: RigidBody, pixels, geometry: XrayGeometry, *, sigma_p
     rng = np.random.default_rng(seed)
     if initial_state is None:
         z = rng.standard_normal((nwalkers, dim))
-        start = np.linalg.solve(low.T, z.T).T  # ~ N(0, info⁻¹)
+        # ~ N(0, info⁻¹); C order: emcee keeps the start's memory layout for its coordinates
+        start = np.ascontiguousarray(np.linalg.solve(low.T, z.T).T)
     else:
-        start = np.asarray(initial_state, np.float64)
+        start = np.ascontiguousarray(initial_state, np.float64)
         if start.shape != (nwalkers, dim):
             raise ValueError(f"sample_posterior: initial_state must have shape ({nwalkers}, "
                              f"{dim}); got {start.shape}.")
@@ -642,6 +648,9 @@ def sample_posterior(body: RigidBody, pixels, geometry: XrayGeometry, *, sigma_p
         moves = None
     sampler = emcee.EnsembleSampler(nwalkers, dim, log_prob, vectorize=True, moves=moves)
     sampler.random_state = np.random.RandomState(seed).get_state()
+    # the red/blue moves evaluate half-ensembles: compile those sizes before the timed run
+    for size in {nwalkers // 2, nwalkers - nwalkers // 2}:
+        log_prob.compile(size)
     t_setup = time.perf_counter() - t0
     t0 = time.perf_counter()
     sampler.run_mcmc(emcee.State(start, log_prob=lp0), nsteps, progress=progress)
