@@ -7,7 +7,7 @@ import pytest
 import diffpose as dp
 from diffpose.analysis._propagation import (
     JOINT_DOF_NAMES,
-    ErrorBudget,
+    CalibrationBudget,
     budget_from_monte_carlo,
     draw_geometries,
     monte_carlo_calibration,
@@ -116,7 +116,7 @@ def test_report(knee):
                            cal, sigma_px=SIGMA)
     text = b.report()
     assert "linearised" in text and "t_z" in text and "calib. share" in text
-    assert isinstance(b, ErrorBudget)
+    assert isinstance(b, CalibrationBudget)
 
 
 def test_draw_geometries(knee):

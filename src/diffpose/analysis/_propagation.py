@@ -51,7 +51,7 @@ JOINT_DOF_NAMES = ("angle_1", "angle_2", "angle_3", "t_x", "t_y", "t_z")
 
 
 @dataclasses.dataclass(frozen=True)
-class ErrorBudget:
+class CalibrationBudget:
     """Per-frame covariances of six DOFs split by source, NumPy arrays.
 
     - `noise_covariance (T, 6, 6)`: from centroid noise alone (calibration exact).
@@ -178,7 +178,7 @@ def _sensitivities(pose: Pose, markers, weights, ref: Reference, index):
 
 
 def propagate_calibration(body: RigidBody, pose: Pose, geometry: XrayGeometry, calibration, *,
-                          sigma_px, pixels=None, mask=None, free=None) -> ErrorBudget:
+                          sigma_px, pixels=None, mask=None, free=None) -> CalibrationBudget:
     """Linearised budget of one body's world pose: centroid noise vs calibration, per frame.
 
     Arguments:
@@ -193,14 +193,14 @@ def propagate_calibration(body: RigidBody, pose: Pose, geometry: XrayGeometry, c
         free: the calibration groups included (`"source"`, `"rotation"`,
             `"principal_point"`, `"sid"`; default all).
 
-    Returns an `ErrorBudget` on the detector axes (`DETECTOR_DOF_NAMES`).
+    Returns a `CalibrationBudget` on the detector axes (`DETECTOR_DOF_NAMES`).
     """
     cov_noise, d_world, _ = _linear_parts(body, pose, geometry, calibration, sigma_px, pixels,
                                           mask, free)
     sigma_theta = _calibration(calibration, free)[1]
     cov_cal = np.einsum("tij,jk,tlk->til", d_world, sigma_theta, d_world)
     to_det = lambda c: np.asarray(to_detector_frame(c, geometry))  # noqa: E731
-    return ErrorBudget(to_det(cov_noise), to_det(cov_cal), DETECTOR_DOF_NAMES, "linearised")
+    return CalibrationBudget(to_det(cov_noise), to_det(cov_cal), DETECTOR_DOF_NAMES, "linearised")
 
 
 def _linear_parts(body, pose, geometry, calibration, sigma_px, pixels, mask, free):
@@ -249,14 +249,14 @@ def _check_sequence(sequence):
 def propagate_relative(reference_body: RigidBody, reference_pose: Pose, moving_body: RigidBody,
                        moving_pose: Pose, geometry: XrayGeometry, calibration, *, sigma_px,
                        reference_pixels=None, moving_pixels=None, free=None,
-                       sequence: str = "xyz") -> ErrorBudget:
+                       sequence: str = "xyz") -> CalibrationBudget:
     """Linearised budget of joint kinematics (`moving` relative to `reference`, e.g. the femur
     relative to the tibia): centroid noise (independent between the bodies) vs calibration
     (one error shared by both bodies, so it is combined before the covariance is formed).
 
     Poses are `(T,)` (or single) fitted world-from-body poses of both bodies in the same
     frames; `*_pixels (T, n, 2)` optionally restrict each body to its visible markers. Returns
-    an `ErrorBudget` over `JOINT_DOF_NAMES` (Cardan angles of `sequence`, rad, then the moving
+    a `CalibrationBudget` over `JOINT_DOF_NAMES` (Cardan angles of `sequence`, rad, then the moving
     origin in the reference frame, mm).
     """
     sequence = _check_sequence(sequence)
@@ -273,7 +273,7 @@ def propagate_relative(reference_body: RigidBody, reference_pose: Pose, moving_b
              + np.einsum("tij,tjk,tlk->til", g_m, cov_m, g_m))
     d_rel = np.einsum("tij,tjp->tip", g_r, d_r) + np.einsum("tij,tjp->tip", g_m, d_m)
     calib = np.einsum("tip,pq,tjq->tij", d_rel, sigma_theta, d_rel)
-    return ErrorBudget(noise, calib, JOINT_DOF_NAMES, "linearised")
+    return CalibrationBudget(noise, calib, JOINT_DOF_NAMES, "linearised")
 
 
 # --- Monte Carlo ------------------------------------------------------------------------------
@@ -326,7 +326,7 @@ def monte_carlo_calibration(body: RigidBody, pixels, geometry: XrayGeometry, cal
       angles of `sequence` rad, the moving origin in `body`'s frame mm) minus the nominal
       ones.
 
-    `ErrorBudget`-style covariances follow as `np.cov` over the draws
+    `CalibrationBudget`-style covariances follow as `np.cov` over the draws
     (`budget_from_monte_carlo`).
     """
     sigma = check_positive_scalar(sigma_px, "sigma_px", allow_none=False)
@@ -358,8 +358,8 @@ def monte_carlo_calibration(body: RigidBody, pixels, geometry: XrayGeometry, cal
     return out
 
 
-def budget_from_monte_carlo(noise_errors, calibration_errors, dof_names) -> ErrorBudget:
-    """An `ErrorBudget` from Monte Carlo error samples `(K, T, 6)` of each source (NaN draws
+def budget_from_monte_carlo(noise_errors, calibration_errors, dof_names) -> CalibrationBudget:
+    """An `CalibrationBudget` from Monte Carlo error samples `(K, T, 6)` of each source (NaN draws
     are dropped per frame): the covariance over the draws, frame by frame."""
     def cov(e):
         e = np.asarray(e, np.float64)
@@ -372,5 +372,5 @@ def budget_from_monte_carlo(noise_errors, calibration_errors, dof_names) -> Erro
                 out[t] = np.cov(x, rowvar=False)
         return out
 
-    return ErrorBudget(cov(noise_errors), cov(calibration_errors), tuple(dof_names),
+    return CalibrationBudget(cov(noise_errors), cov(calibration_errors), tuple(dof_names),
                        "monte carlo", int(np.shape(calibration_errors)[0]))
