@@ -8,7 +8,16 @@ from . import io as io
 from . import pipeline as pipeline
 from . import simulate as simulate
 from ._cache import enable_compilation_cache as enable_compilation_cache
+from .analysis import CalibrationBudget as CalibrationBudget
 from .analysis import Design as Design
+from .analysis import PosePrior as PosePrior
+from .analysis import Posterior as Posterior
+from .analysis import check_laplace as check_laplace
+from .analysis import corner_plot as corner_plot
+from .analysis import monte_carlo_calibration as monte_carlo_calibration
+from .analysis import propagate_calibration as propagate_calibration
+from .analysis import propagate_relative as propagate_relative
+from .analysis import sample_posterior as sample_posterior
 from .analysis import ErrorBudget as ErrorBudget
 from .analysis import cardan_angles as cardan_angles
 from .analysis import design_markers as design_markers
@@ -42,6 +51,7 @@ from .calibrate import save_calibration as save_calibration
 from .calibrate import write_mayacam as write_mayacam
 from .estimate import PoseFit as PoseFit
 from .estimate import Status as Status
+from .estimate import check_linearisation as check_linearisation
 from .estimate import crlb as crlb
 from .estimate import initial_pose as initial_pose
 from .estimate import ray_residuals as ray_residuals

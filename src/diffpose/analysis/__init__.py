@@ -21,3 +21,16 @@ from ._design import DesignHistory as DesignHistory
 from ._design import design_markers as design_markers
 from ._design import plot_design as plot_design
 from ._design import verify_design as verify_design
+from ._corner import corner_plot as corner_plot
+from ._posterior import LaplaceMove as LaplaceMove
+from ._posterior import PosePrior as PosePrior
+from ._posterior import Posterior as Posterior
+from ._posterior import ShortChainWarning as ShortChainWarning
+from ._posterior import check_laplace as check_laplace
+from ._posterior import sample_posterior as sample_posterior
+from ._propagation import CalibrationBudget as CalibrationBudget
+from ._propagation import budget_from_monte_carlo as budget_from_monte_carlo
+from ._propagation import draw_geometries as draw_geometries
+from ._propagation import monte_carlo_calibration as monte_carlo_calibration
+from ._propagation import propagate_calibration as propagate_calibration
+from ._propagation import propagate_relative as propagate_relative

@@ -2,6 +2,7 @@
 
 from ._fit import PoseFit as PoseFit
 from ._fit import to_detector_frame as to_detector_frame
+from ._information import check_linearisation as check_linearisation
 from ._information import crlb as crlb
 from ._residuals import ray_residuals as ray_residuals
 from ._residuals import reprojection_residuals as reprojection_residuals
