@@ -67,7 +67,7 @@ def main(argv=None):
     fps = 30.0
     cycles = args.frames / (fps * 56 / 30) if args.frames else 1
     seq = dp.simulate.knee_flexion_sequence(fps=fps, cycles=max(cycles, 0.1), seed=0)
-    cine = simulate_knee_cine(seq, ImagingParams.flat_panel(photons_per_pixel=16000.0), seed=0)
+    cine = simulate_knee_cine(seq, ImagingParams.flat_panel(), seed=0)
     frames = cine.frames[: args.frames]
     num = frames.shape[0]
     clicks = {n: np.round(cine.truth[n].centres_px[0]) for n in ("femur", "tibia")}

@@ -61,7 +61,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=3)
     ap.add_argument("--cycles", type=float, default=3.0)
-    ap.add_argument("--dose", type=float, default=16000.0, help="photons per pixel")
+    ap.add_argument("--dose", type=float, default=4000.0, help="photons per pixel")
     ap.add_argument("--markdown", action="store_true")
     args = ap.parse_args(argv)
     errs, total, preds = [], 0, []

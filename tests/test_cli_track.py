@@ -17,9 +17,8 @@ from diffpose.simulate._radiograph import ImagingParams
 def files(tmp_path_factory):
     d = tmp_path_factory.mktemp("track")
     seq = dp.simulate.knee_flexion_sequence(cycles=0.35, seed=2)
-    cine = simulate_knee_cine(seq, ImagingParams.flat_panel(photons_per_pixel=16000.0,
-                                                             polarity="dark",
-                                                             response="linear"), seed=3)
+    cine = simulate_knee_cine(seq, ImagingParams.flat_panel(polarity="dark", response="linear"),
+                              seed=3)
     dp.io.write_dicom(d / "cine.dcm", cine.frames, pixel_spacing_mm=cine.pixel_spacing_mm,
                       frame_time_s=cine.frame_time_s, sid_mm=cine.sid_mm,
                       transfer_syntax="jpeg-ls-lossless")

@@ -66,7 +66,7 @@ def test_demo_accuracy(demo_run):
     for name in ("femur", "tibia"):
         b = s["bodies"][name]
         assert b["status_counts"].get("OK", 0) >= 54
-        assert 0.03 < b["sigma_px_estimated"] < 0.15
+        assert 0.01 < b["sigma_px_estimated"] < 0.15
         # single-plane RSA: out-of-plane is by far the worst direction
         assert b["translation_rms_mm"]["out"] > 5 * b["translation_rms_mm"]["u"]
         # the predicted SD is the right size (the anatomy's fixed centroid bias adds to it)

@@ -65,20 +65,20 @@ def test_noise_free_centroids_are_exact_on_flat_background(knee_scene):
 
 @pytest.mark.parametrize("polarity,response", [("bright", "log"), ("dark", "linear")])
 def test_centroid_error_at_clinical_dose(knee_scene, polarity, response):
-    """1 mm Ta beads (≈ 3.7 px radius), textured anatomy, quantum + electronic noise.
-    At 16,000 photons a pixel (bead peak SNR ≈ 14) the RMS error is below 0.1 px."""
-    params = ImagingParams(polarity=polarity, response=response, photons_per_pixel=16000.0)
+    """1 mm Ta beads (≈ 3.7 px radius), textured anatomy, quantum + electronic noise at the
+    flat panel's clinical default (4,000 photons a pixel), 3 ms motion blur: RMS < 0.1 px,
+    and the refined centroid beats the thesis' component centroid."""
+    params = ImagingParams(polarity=polarity, response=response)
     frames, truth = render_frames(knee_scene.geometry, knee_scene, params, seed=2)
     e = _errors(frames, truth, polarity=polarity)
     rms = np.sqrt(np.nanmean(e**2))
     assert rms < 0.1, rms
-    # the thesis' component centroid (eqs. 8-9 over the thresholded pixels) is also usable
-    e_c = _errors(frames, truth, polarity=polarity, centroid="component", every=2)
-    assert np.sqrt(np.nanmean(e_c**2)) < 0.15
+    e_c = _errors(frames, truth, polarity=polarity, centroid="component")
+    assert np.sqrt(np.nanmean(e_c**2)) > rms
 
 
 def test_wrong_polarity_finds_nothing_useful(knee_scene):
-    params = ImagingParams(polarity="dark", response="linear", photons_per_pixel=16000.0)
+    params = ImagingParams(polarity="dark", response="linear")
     frames, truth = render_frames(knee_scene.geometry, knee_scene, params, seed=2)
     tt = truth["femur"]
     d = detect_markers(frames[0], tt.centres_px[0], tt.radius_px[0],

@@ -12,7 +12,7 @@ from diffpose.simulate._radiograph import ImagingParams, render_frames
 @pytest.fixture(scope="module")
 def knee():
     seq = dp.simulate.knee_flexion_sequence(fps=30, cycles=0.6, seed=4)
-    frames, truth = render_frames(seq.geometry, seq, ImagingParams(photons_per_pixel=16000.0),
+    frames, truth = render_frames(seq.geometry, seq, ImagingParams(),
                                   seed=7)
     clicks = {name: truth[name].centres_px[0] + np.random.default_rng(1).normal(0, 1.0, (8, 2))
               for name in truth}

@@ -82,8 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="number of flexion-extension cycles (default: 3)")
     demo.add_argument("--seed", type=int, default=0, metavar="S",
                       help="seed of the anatomy texture and image noise (default: 0)")
-    demo.add_argument("--dose", type=_positive_float, default=16000.0, metavar="PHOTONS",
-                      help="photons per pixel of the unattenuated beam (default: 16000)")
+    demo.add_argument("--dose", type=_positive_float, default=4000.0, metavar="PHOTONS",
+                      help="photons per pixel of the unattenuated beam (default: 4000, the flat panel's clinical level)")
     demo.set_defaults(func=_run_demo)
 
     cal = sub.add_parser(

@@ -176,7 +176,7 @@ def _centroid_rms(tr, cine) -> dict:
 
 def run_demo(out_dir="diffpose_demo", *, cycles: float = 3, fps: float = 30.0, seed: int = 0,
              max_flexion_deg: float = 55.0, speed_deg_s: float = 60.0,
-             photons_per_pixel: float = 16000.0, transfer_syntax: str = "rle",
+             photons_per_pixel: float = 4000.0, transfer_syntax: str = "rle",
              occlusion: bool = True, verbose: bool = True) -> dict:
     """Simulate a knee cine, write it to files, track both bones from the files, and report.
 
