@@ -157,3 +157,27 @@ def test_bad_input(knee):
         track(frames[:3], [dp.RigidBody(seq.femur.markers_mm)], g, clicks["femur"])
     with pytest.raises(ValueError, match="max_rms_px"):
         TrackingParams(max_rms_px=-1)
+
+
+def test_image_intensifier_cine_with_distortion_model():
+    """Dark ~3.7 px beads on textured anatomy in a circular, distorted, vignetted field
+    (simulated image intensifier): tracked with the distortion model, the poses are right;
+    without it the pincushion puts them ~15 mm off along the beam."""
+    seq = dp.simulate.knee_flexion_sequence(cycles=0.5, seed=1)
+    cine = dp.simulate.simulate_knee_cine(seq, seed=1, intensifier=True)
+    model = cine.params.distortion.to_model()
+    clicks = {n: np.round(cine.truth[n].centres_px[0]) for n in ("femur", "tibia")}
+    params = TrackingParams(detection=dp.DetectionParams(polarity="dark"))
+    errs = {}
+    for label, dist in (("corrected", model), ("raw", None)):
+        tr = track(cine.frames, cine.bodies, cine.geometry, clicks, times_s=cine.times_s,
+                   params=params, distortion=dist)
+        assert all(np.all(tr.status[n] <= TrackStatus.REDETECTED) for n in tr.names)
+        frame = np.asarray(cine.geometry.detector_frame())
+        errs[label] = {n: (np.asarray(tr.poses[n].translation_mm)
+                           - np.asarray(cine.poses[n].translation_mm)) @ frame.T
+                       for n in tr.names}
+    for n in ("femur", "tibia"):
+        rms = np.sqrt(np.mean(errs["corrected"][n] ** 2, axis=0))
+        assert np.all(rms[:2] < 0.1) and rms[2] < 1.5, rms
+        assert np.sqrt(np.mean(errs["raw"][n][:, 2] ** 2)) > 5.0
