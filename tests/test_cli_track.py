@@ -118,3 +118,34 @@ def test_initial_csv_errors(tmp_path):
         (tmp_path / name).write_text(text)
         with pytest.raises(ValueError, match=match):
             read_initial_csv(tmp_path / name, bodies)
+
+
+def test_track_lossy_jpeg_dicom_without_tags(tmp_path):
+    """8-bit JPEG-baseline multi-frame DICOM with no spacing, timing or geometry tags (what
+    many real XA exports look like): the calibration supplies the geometry, frames are evenly
+    spaced, and tracking still works from the file."""
+    from diffpose.pipeline import run_track
+
+    seq = dp.simulate.knee_flexion_sequence(cycles=0.5, seed=5)
+    cine = simulate_knee_cine(seq, seed=5)
+    f8 = np.clip(cine.frames / cine.frames.max() * 255.0, 0, 255).astype(np.uint8)
+    dp.io.write_dicom(tmp_path / "cine.dcm", f8, transfer_syntax="jpeg-baseline",
+                      jpeg_quality=85)
+    rad = dp.io.read_radiographs(tmp_path / "cine.dcm")
+    assert rad.frame_time_s is None and rad.pixel_spacing_mm is None
+    assert rad.geometry_hints.sid_mm is None
+    dp.save_calibration(tmp_path / "cal.json", seq.geometry)
+    write_body_csv(tmp_path / "femur.csv", seq.femur)
+    write_body_csv(tmp_path / "tibia.csv", seq.tibia)
+    write_initial_csv(tmp_path / "init.csv",
+                      {n: np.round(cine.truth[n].centres_px[0]) for n in ("femur", "tibia")})
+    s = run_track(tmp_path / "cine.dcm", [tmp_path / "femur.csv", tmp_path / "tibia.csv"],
+                  tmp_path / "cal.json", tmp_path / "init.csv", tmp_path / "out", overlays=0)
+    tr = s["track"]
+    assert tr.times_s is None
+    for n in tr.names:
+        assert np.all(tr.tracked(n))
+        t = cine.truth[n]
+        ok = t.visible & ~t.overlapped
+        e = np.where(ok[..., None], tr.centroids_px[n] - t.centres_px, np.nan)
+        assert np.sqrt(np.nanmean(e**2)) < 0.1
