@@ -470,40 +470,18 @@ def _calibration_prior(calibration, geometry, free, dtype):
         if free is not None:
             raise ValueError("sample_posterior: calibration_free needs calibration=.")
         return None, None, ()
-    if not (hasattr(calibration, "geometry") and hasattr(calibration, "covariance")
-            and hasattr(calibration, "parameter_names")):
-        raise TypeError("sample_posterior: calibration must be a Calibration or a GeometryPrior "
-                        f"(geometry, covariance, parameter_names); got "
-                        f"{type(calibration).__name__}.")
-    from ..calibrate._joint import GROUPS
+    from ._propagation import _calibration
 
-    groups = tuple(GROUPS) if free is None else ((free,) if isinstance(free, str) else
-                                                 tuple(free))
-    for g in groups:
-        if g not in GROUPS:
-            raise ValueError(f"sample_posterior: unknown calibration group {g!r}; the groups are "
-                             f"{tuple(GROUPS)}.")
-    if not groups:
-        raise ValueError("sample_posterior: calibration_free is empty; pass calibration=None to "
-                         "hold the geometry fixed.")
-    index = tuple(sorted({i for g in groups for i in GROUPS[g]}))
-    names = tuple(calibration.parameter_names)
-    missing = [BASE_NAMES[i] for i in index if BASE_NAMES[i] not in names]
-    if missing:
-        raise ValueError(f"sample_posterior: the calibration has no covariance for {missing}.")
-    cov = np.asarray(calibration.covariance, np.float64)
-    if cov.shape != (len(names), len(names)):
-        raise ValueError(f"sample_posterior: calibration.covariance must be ({len(names)}, "
-                         f"{len(names)}); got {cov.shape}.")
-    sel = [names.index(BASE_NAMES[i]) for i in index]
-    sub = cov[np.ix_(sel, sel)]
+    # the same parameter selection as the propagation functions (groups, names, submatrix)
     try:
-        if not np.all(np.isfinite(sub)):
-            raise np.linalg.LinAlgError
-        low = np.linalg.cholesky(0.5 * (sub + sub.T))
+        index, sub = _calibration(calibration, free)
+    except (TypeError, ValueError) as err:
+        raise type(err)(f"sample_posterior: {err}") from None
+    try:
+        low = np.linalg.cholesky(sub)
     except np.linalg.LinAlgError:
         raise ValueError("sample_posterior: the calibration covariance of the sampled parameters "
-                         "is not finite and positive definite.") from None
+                         "is not positive definite.") from None
     if np.sign(np.linalg.det(np.asarray(geometry.detector_frame()))) != np.sign(np.linalg.det(
             np.asarray(calibration.geometry.detector_frame()))):
         raise ValueError("sample_posterior: geometry and calibration.geometry differ in "

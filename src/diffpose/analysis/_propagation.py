@@ -122,6 +122,9 @@ def _calibration(calibration, free):
     if missing:
         raise ValueError(f"the calibration has no covariance for {missing}.")
     cov = np.asarray(calibration.covariance, np.float64)
+    if cov.shape != (len(names), len(names)):
+        raise ValueError(f"calibration.covariance must be ({len(names)}, {len(names)}); got "
+                         f"{cov.shape}.")
     sel = [names.index(BASE_NAMES[i]) for i in index]
     sub = cov[np.ix_(sel, sel)]
     if not np.all(np.isfinite(sub)) or np.any(np.linalg.eigvalsh(0.5 * (sub + sub.T)) < 0):
