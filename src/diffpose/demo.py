@@ -226,17 +226,11 @@ def run_demo(out_dir="diffpose_demo", *, cycles: float = 3, fps: float = 30.0, s
     truth = _joint_dofs(seq.tibia_pose, seq.femur_pose)
     t0 = time.perf_counter()
     s = run_track(dcm, body_paths, cal, initial, out_dir, moving="femur", reference="tibia",
-                  progress=False)
+                  progress=False, truth_dofs=truth, columns=DOF_COLUMNS, labels=DOF_LABELS,
+                  title="Femur relative to tibia from the simulated DICOM cine: estimate vs "
+                  "truth")
     elapsed = time.perf_counter() - t0
     tr = s["track"]
-    from .pipeline import track_to_outputs
-
-    # rewrite the kinematics with the truth beside the estimate (same file names)
-    outs = track_to_outputs(tr, seq.geometry, s["radiographs"].frames, out_dir, moving="femur",
-                            reference="tibia", overlays=0, truth_dofs=truth,
-                            columns=DOF_COLUMNS, labels=DOF_LABELS,
-                            title="Femur relative to tibia from the simulated DICOM cine: "
-                            "estimate vs truth")
     fits = {n: tr.fits[n] for n in _ORDER}
     summary, est, _, used = summarize(seq, fits)
     summary.update(
@@ -245,9 +239,7 @@ def run_demo(out_dir="diffpose_demo", *, cycles: float = 3, fps: float = 30.0, s
         track_status={n: {st.name: int(np.sum(tr.status[n] == st)) for st in TrackStatus
                           if np.any(tr.status[n] == st)} for n in _ORDER},
     )
-    paths = dict(s["paths"])
-    paths.update(outs["paths"], overlays=s["paths"]["overlays"], dicom=dcm, calibration=cal,
-                 initial=initial)
+    paths = dict(s["paths"], dicom=dcm, calibration=cal, initial=initial)
     summary.update(paths=paths, csv=paths["kinematics"], png=paths["kinematics_png"])
     summary["report"] = _format_report(summary, fits)
     if verbose:

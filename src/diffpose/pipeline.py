@@ -191,9 +191,10 @@ def track_to_outputs(tr: Track, geometry: XrayGeometry, frames, out_dir, *, movi
 def run_track(frames_path, body_paths, calibration_path, initial_path, out_dir, *,
               polarity: str = "bright", fps=None, sigma_px=None, moving=None, reference=None,
               sequence: str = "xyz", overlays: int = 6, progress=None,
-              params: TrackingParams | None = None) -> dict:
+              params: TrackingParams | None = None, **outputs) -> dict:
     """The whole job from files (what `diffpose track` runs). Returns the summary of
-    `track_to_outputs` plus the `Track` under `"track"`."""
+    `track_to_outputs` plus the `Track` under `"track"`; `outputs` (`truth_dofs`, `columns`,
+    `labels`, `title`) are passed on to `track_to_outputs`."""
     from .calibrate import load_geometry
     from .io import read_radiographs
 
@@ -219,7 +220,8 @@ def run_track(frames_path, body_paths, calibration_path, initial_path, out_dir, 
     tr = track(radiographs.frames, bodies, geometry, initial, params=params, times_s=times,
                fps=fps, sigma_px=sigma_px, progress=progress)
     summary = track_to_outputs(tr, geometry, radiographs.frames, out_dir, moving=moving,
-                               reference=reference, sequence=sequence, overlays=overlays)
+                               reference=reference, sequence=sequence, overlays=overlays,
+                               **outputs)
     summary["track"] = tr
     summary["radiographs"] = radiographs
     return summary

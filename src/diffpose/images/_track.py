@@ -219,10 +219,10 @@ def _check_initial(initial_px, bodies: dict) -> dict:
         if np.count_nonzero(np.all(np.isfinite(px), axis=1)) < 4:
             raise ValueError(f"track: body {name!r}: at least 4 initial bead positions are "
                              f"needed; got {np.count_nonzero(np.all(np.isfinite(px), axis=1))}.")
-        extra = set(initial_px) - set(bodies)
-        if extra:
-            raise ValueError(f"track: initial_px names unknown bodies: {sorted(extra)}.")
         out[name] = px
+    extra = set(initial_px) - set(bodies)
+    if extra:
+        raise ValueError(f"track: initial_px names unknown bodies: {sorted(extra)}.")
     return out
 
 
@@ -377,11 +377,11 @@ class _Tracker:
     # -- one attempt ----------------------------------------------------------------------
     def detect(self, img, st, pred_px, radius, scale=1.0):
         dp = self.params.detection
+        window = None
         if scale != 1.0:
-            w = int(math.ceil(dp.window_for(float(np.max(radius))) * scale)) | 1
-            dp = dataclasses.replace(dp, window_px=w)
+            window = int(math.ceil(dp.window_for(float(np.max(radius))) * scale)) | 1
         return detect_markers(img, pred_px, radius, params=dp, previous_area_px=st.area,
-                              previous_intensity=st.intensity)
+                              previous_intensity=st.intensity, window_px=window)
 
     def detect_all(self, img, states, preds, radii):
         """One `detect_markers` call for the beads of every body (one mosaic, one filter and

@@ -222,6 +222,10 @@ def write_body_csv(path, body: RigidBody) -> str:
     return path
 
 
+def _num(x) -> str:
+    return f"{x:.6f}" if np.isfinite(x) else ""
+
+
 def write_track_csv(path, track, geometry) -> str:
     """Per frame and body: time, statuses, pose (rotation vector rad, translation mm,
     quaternion wxyz), translation standard deviations on the detector axes (u, v,
@@ -255,17 +259,13 @@ def write_track_csv(path, track, geometry) -> str:
                 b = per_body[name]
                 ts = TrackStatus(int(track.status[name][i])).name
                 fs = "" if b["fit_status"] is None else Status(int(b["fit_status"][i])).name
-
-                def num(x):
-                    return f"{x:.6f}" if np.isfinite(x) else ""
-
                 row = [i, "" if times is None else f"{times[i]:.6f}", name, ts, fs,
-                       *(num(x) for x in b["rv"][i]), *(num(x) for x in b["t"][i]),
-                       *(num(x) for x in b["q"][i])]
+                       *(_num(x) for x in b["rv"][i]), *(_num(x) for x in b["t"][i]),
+                       *(_num(x) for x in b["q"][i])]
                 if b["sd"] is not None:
-                    row += [num(b["sd"][k][i]) for k in ("t_u", "t_v", "t_out")]
+                    row += [_num(b["sd"][k][i]) for k in ("t_u", "t_v", "t_out")]
                 else:
                     row += ["", "", ""]
-                row += [num(b["rms"][i]), int(b["n"][i])]
+                row += [_num(b["rms"][i]), int(b["n"][i])]
                 w.writerow(row)
     return path
