@@ -23,9 +23,10 @@ import os
 
 import numpy as np
 
-from . import analysis, estimate
+from . import estimate
 from .estimate import Status
 from .images import TrackStatus
+from .pipeline import joint_kinematics
 from .simulate import knee_flexion_sequence
 
 DOF_COLUMNS = ("flexion_deg", "abduction_deg", "rotation_deg", "tx_mm", "ty_mm", "tz_mm")
@@ -37,9 +38,7 @@ _ORDER = ("tibia", "femur")
 
 def _joint_dofs(reference, moving) -> np.ndarray:
     """`(T,6)`: Cardan "xyz" angles in degrees, then the translation in mm."""
-    rel = analysis.relative_pose(reference, moving)
-    angles = np.degrees(np.asarray(analysis.cardan_angles(rel, "xyz")))
-    return np.concatenate([angles, np.asarray(rel.translation_mm)], axis=-1)
+    return joint_kinematics(reference, moving, "xyz")
 
 
 def _status_counts(fit) -> dict[str, int]:
