@@ -4,7 +4,8 @@ The whole-sequence problem of `solve_smoothed` has unknowns `y (T, 6)` (one pose
 frame) and residuals `{"frames": (T, m), "prior": (T-2, 6)}`: frame `t`'s reprojection residuals
 depend on `y[t]` only, prior residual `k` on `y[k], y[k+1], y[k+2]`. So the Jacobian has at most
 three non-zero blocks per row block and columns of frames `t ≡ c (mod 3)` never share a row:
-18 coloured JVPs (`J @ P_c`, one per colour and coordinate) recover every block. The normal
+6 JVPs recover the frame blocks and 18 coloured JVPs of the prior part (`J @ P_c`, one per
+colour and coordinate) the prior blocks. The normal
 matrix `JᵀJ` is then block-pentadiagonal (half-bandwidth 2 frames) and is factorised as a
 block-tridiagonal matrix of super-blocks of 4 frames (24 × 24) by a `lax.scan` — linear time and
 memory, no dense `6T × 6T` matrix anywhere.
@@ -21,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 
-SUPER = 4  # frames per super-block; must be ≥ the half-bandwidth (2)
+SUPER = 2  # frames per super-block; must be ≥ the half-bandwidth (2)
 
 
 def _probes(num_frames, colours, dtype):
@@ -37,12 +38,14 @@ def _probes(num_frames, colours, dtype):
 
 def _band_from_jacobian(operator, num_frames, dtype):
     """Blocks of J: per-frame rows `(T, m, 6)` and prior rows `(T-2, 3, 6, 6)`."""
+    # a frame's residuals depend on its own increment only: one probe per coordinate (all
+    # frames at once) recovers their blocks; the prior rows need the 3 colours. Only the
+    # part of the JVP that each uses is computed (the rest is dead code to XLA).
+    frames = jax.vmap(lambda p: operator.mv(p)["frames"])(_probes(num_frames, 1, dtype))
+    frames = jnp.moveaxis(frames, 0, -1)  # (T, m, 6)
     probes = _probes(num_frames, 3, dtype)
-    cols = jax.vmap(operator.mv)(probes)  # dict of (18, ...)
-    t = jnp.arange(num_frames)
-    fr = cols["frames"].reshape(3, 6, num_frames, -1)  # (colour, coord, T, m)
-    frames = jnp.moveaxis(fr[t % 3, :, t, :], 1, -1)  # (T, m, 6)
-    pr = cols["prior"].reshape(3, 6, num_frames - 2, 6)  # (colour, coord, K, 6)
+    pr = jax.vmap(lambda p: operator.mv(p)["prior"])(probes)
+    pr = pr.reshape(3, 6, num_frames - 2, 6)  # (colour, coord, K, 6)
     k = jnp.arange(num_frames - 2)
     prior = jnp.stack(
         [jnp.moveaxis(pr[(k + j) % 3, :, k, :], 1, -1) for j in range(3)], axis=1
@@ -175,6 +178,15 @@ class BandedState(eqx.Module):
     prior: jnp.ndarray | None
 
 
+def factor_least_squares(frames, prior, num_frames) -> BandedState:
+    """Factor `JᵀJ` of a Jacobian given by its blocks (`frames (T, m, 6)`, `prior
+    (T-2, 3, 6, 6)`, as `_band_from_jacobian` returns them)."""
+    b0, b1, b2 = _normal_band(frames, prior, num_frames)
+    d, e, _ = _super_blocks(b0, b1, b2)
+    lowers, cs = block_tridiagonal_cholesky(d, e)
+    return BandedState(lowers, cs, frames, prior)
+
+
 class BandedSequenceSolver(lx.AbstractLinearSolver):
     """Least-squares / SPD solves for the whole-sequence problem's band structure (see module
     docstring). `num_frames` is static; the operator's input is `(T, 6)`."""
@@ -186,13 +198,11 @@ class BandedSequenceSolver(lx.AbstractLinearSolver):
         dtype = jax.tree_util.tree_leaves(operator.in_structure())[0].dtype
         if isinstance(operator.out_structure(), dict):
             frames, prior = _band_from_jacobian(operator, self.num_frames, dtype)
-            b0, b1, b2 = _normal_band(frames, prior, self.num_frames)
-        else:
-            frames = prior = None
-            b0, b1, b2 = _band_from_square(operator, self.num_frames, dtype)
+            return factor_least_squares(frames, prior, self.num_frames)
+        b0, b1, b2 = _band_from_square(operator, self.num_frames, dtype)
         d, e, _ = _super_blocks(b0, b1, b2)
         lowers, cs = block_tridiagonal_cholesky(d, e)
-        return BandedState(lowers, cs, frames, prior)
+        return BandedState(lowers, cs, None, None)
 
     def compute(self, state: BandedState, vector, options):
         del options

@@ -28,7 +28,7 @@ import optimistix as optx
 
 from ..geometry import Pose, RigidBody, XrayGeometry
 from ..geometry import _so3
-from ._banded import BandedSequenceSolver
+from ._banded import BandedSequenceSolver, _band_from_jacobian, factor_least_squares
 from ._camera import Camera, linearise
 from ._fit import PoseFit, to_detector_frame
 from ._solve import _chi2_quantile, _left_jacobian_apply, padded_length, solve_sequence
@@ -219,22 +219,23 @@ def _detector_block(frame):
     return jnp.block([[frame, zero], [zero, frame]])
 
 
-def _scatter_terms(fit: PoseFit, per_frame: Pose, per_cov, big, usable):
+def _scatter_terms(pose: Pose, covariance, per_frame: Pose, per_cov, big, usable):
     """Per frame and DOF (detector axes): `d = z - x̂` (per-frame minus smoothed pose), the
     per-frame and smoothed variances `S`, `P`, the variance `S - P` that `d` has if the prior
     is right, and the frames where all of them are finite. JAX, so that `jax.grad` runs
     through its users."""
-    big = jnp.asarray(big, fit.covariance.dtype)
-    d = fit.pose.local(per_frame) @ big.T
+    big = jnp.asarray(big, covariance.dtype)
+    d = pose.local(per_frame) @ big.T
     s_dd = jnp.diagonal(jnp.asarray(per_cov), axis1=1, axis2=2)
-    p_dd = jnp.diagonal(jnp.einsum("ij,tjk,lk->til", big, fit.covariance, big), axis1=1,
+    p_dd = jnp.diagonal(jnp.einsum("ij,tjk,lk->til", big, covariance, big), axis1=1,
                         axis2=2)
     expect = jnp.clip(s_dd - p_dd, 0.0, None)
     ok = jnp.asarray(usable) & jnp.all(jnp.isfinite(d), -1) & jnp.all(jnp.isfinite(expect), -1)
     return d, s_dd, p_dd, expect, ok
 
 
-def _scatter_ratio(fit: PoseFit, per_frame: Pose, per_cov, big, usable, num_se=(3.5,)):
+def _scatter_ratio(pose: Pose, covariance, per_frame: Pose, per_cov, big, usable,
+                   num_se=(3.5,)):
     """Per DOF (detector axes): how much more the per-frame poses scatter about the smoothed
     track than they should if the prior were right, at several time scales.
 
@@ -256,7 +257,8 @@ def _scatter_ratio(fit: PoseFit, per_frame: Pose, per_cov, big, usable, num_se=(
 
     Also returns, per DOF, `mean(S) / mean(P)`: how much the prior still adds."""
     d, s_dd, p_dd, expect, ok = (np.asarray(x) for x in
-                                 _scatter_terms(fit, per_frame, per_cov, big, usable))
+                                 _scatter_terms(pose, covariance, per_frame, per_cov, big,
+                                                usable))
     gain = np.mean(s_dd[ok], 0) / np.maximum(np.mean(p_dd[ok], 0), 1e-300)
     d, expect = d[ok], expect[ok]
     num_se = np.asarray(num_se, float)[:, None]
@@ -291,7 +293,8 @@ def _add_unresolved_motion(fit: PoseFit, per_frame: Pose, per_cov, big, usable):
     poses."""
     if int(np.sum(usable)) < 10:
         return fit
-    d, _, _, expect, ok = _scatter_terms(fit, per_frame, per_cov, big, usable)
+    d, _, _, expect, ok = _scatter_terms(fit.pose, fit.covariance, per_frame, per_cov, big,
+                                         usable)
     cnt = jnp.maximum(jnp.sum(ok), 1)
     e = jnp.sum(jnp.where(ok[:, None], expect, 0.0), 0) / cnt
     excess = jnp.sum(jnp.where(ok[:, None], d**2, 0.0), 0) / cnt - e
@@ -538,18 +541,26 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
     else:
         usable_p = usable
     px_safe = jnp.where(jnp.asarray(weights)[..., None], px, 0.0)
-    core_args = (base, markers, px_safe, jnp.asarray(weights, dtype),
-                 Camera.from_geometry(geometry, dtype), jnp.asarray(1.0 / sigma, dtype),
-                 jnp.asarray(tau, dtype), frame, jnp.sqrt(jnp.asarray(q_tau, dtype)),
-                 None if huber is None else jnp.asarray(huber, dtype))
+    cam = Camera.from_geometry(geometry, dtype)
+    inv_sigma = jnp.asarray(1.0 / sigma, dtype)
+    tau_j = jnp.asarray(tau, dtype)
+    huber_j = None if huber is None else jnp.asarray(huber, dtype)
+    weights_j = jnp.asarray(weights, dtype)
     real = jnp.asarray(np.arange(size) < num)
-    settings = (jnp.asarray(usable_p), real, int(max_steps), float(rtol), float(atol))
     y0 = jnp.zeros((size, 6), dtype)
-    no_huber = jnp.full((6,), jnp.inf, dtype)
-    # c = inf makes the pseudo-Huber loss exactly quadratic; passing an array in every pass
-    # keeps one compiled executable for all of them
-    gauss, y0, acc = _smoothed_core(*core_args, no_huber, y0, *settings)
-    if q_user is None:
+    # The strength is decided on the Gauss–Newton model of the Gaussian problem at the base
+    # poses (linearised once; the prior's rows scale as 1/√q, so a new q costs one banded
+    # factorisation, not a nonlinear solve): the smoothing corrections are small next to the
+    # poses, so one step from the per-frame solution is the smoothed track to second order.
+    model = _linear_model(base, markers, px_safe, weights_j, cam, inv_sigma, tau_j, frame,
+                          huber_j, real, y0)
+
+    def model_solution(q):
+        return _model_solution(*model, base, y0, jnp.sqrt(jnp.asarray(q, dtype)), tau_j,
+                               frame)
+
+    y_m, pose_m, cov_m, acc_m, ok_m = model_solution(q_tau)
+    if q_user is None and bool(ok_m):
         # A prior that the data contradict (the per-frame poses scatter about the smoothed
         # track more than their own noise allows: a motion the prior's model cannot follow,
         # such as a small fast oscillation on a DOF that otherwise moves along a line) is
@@ -559,8 +570,8 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
         # would still report intervals too narrow for the motion it cut)
         relaxed = np.zeros(6, bool)
         for _ in range(_MAX_RELAX):
-            (reject, within), gain = _scatter_ratio(gauss[:num], init_pose, per_cov, big,
-                                                    usable, num_se=(3.5, 1.0))
+            (reject, within), gain = _scatter_ratio(pose_m[:num], cov_m[:num], init_pose,
+                                                    per_cov, big, usable, num_se=(3.5, 1.0))
             fail = (reject > 0) | (relaxed & (within > 0))
             # a DOF whose smoothed variance is already half the per-frame one is as good as
             # unsmoothed: relaxing it further cannot make it less biased, only noisier
@@ -568,27 +579,43 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
             relaxed |= fail
             if not fail.any():
                 break
-            q_tau = np.where(fail, q_tau * _RELAX_FACTOR, q_tau)
-            core_args = core_args[:8] + (jnp.sqrt(jnp.asarray(q_tau, dtype)),) + core_args[9:]
-            gauss, y0, acc = _smoothed_core(*core_args, no_huber, y0, *settings)
-    fit = gauss
+            q_next = np.where(fail, q_tau * _RELAX_FACTOR, q_tau)
+            nxt = model_solution(q_next)
+            if not bool(nxt[-1]):
+                break  # keep the last strength whose model could be solved
+            q_tau = q_next
+            y_m, pose_m, cov_m, acc_m, ok_m = nxt
+    # the nonlinear solve starts from the model's solution at the chosen strength
+    start = y_m if bool(ok_m) else y0
+    core_args = (base, markers, px_safe, weights_j, cam, inv_sigma, tau_j, frame,
+                 jnp.sqrt(jnp.asarray(q_tau, dtype)), huber_j)
+    settings = (jnp.asarray(usable_p), real, int(max_steps), float(rtol), float(atol))
+    no_huber = jnp.full((6,), jnp.inf, dtype)
+    # c = inf makes the pseudo-Huber loss exactly quadratic; passing an array in every pass
+    # keeps one compiled executable for all of them
     if isinstance(prior_huber, str):
-        # then a Huber prior whose threshold is 3 robust SDs of the Gaussian pass' normalised
-        # accelerations per DOF: smooth stretches keep the Gaussian prior, genuine impacts and
-        # reversals (far outliers of the model) cost only linearly.
-        # never below 3 prior SDs: a prior weaker than the data has normalised accelerations
-        # far below 1, and a Huber threshold there would turn it into an L1 prior everywhere
+        # a Huber prior whose threshold is 3 robust SDs of the Gaussian solution's normalised
+        # accelerations per DOF (the model's, at the chosen strength): smooth stretches keep
+        # the Gaussian prior, genuine impacts and reversals (far outliers of the model) cost
+        # only linearly. Never below 3 prior SDs: a prior weaker than the data has normalised
+        # accelerations far below 1, and a Huber threshold there would turn it into an L1
+        # prior everywhere
+        acc = acc_m if bool(ok_m) else jnp.zeros_like(acc_m)
         robust_sd = 1.4826 * jnp.median(jnp.abs(acc[: max(num - 2, 1)]), axis=0)
         c = 3.0 * jnp.maximum(robust_sd, 1.0)
     elif prior_huber is not None:
         c = jnp.broadcast_to(jnp.asarray(prior_huber, dtype), (6,))
     else:
         c = None
-    if c is not None:
-        robust = _smoothed_core(*core_args, c, y0, *settings)[0]
-        # the robust pass starts from the Gaussian solution; should it not converge, the
-        # Gaussian solution is returned rather than an unconverged one
-        fit = robust if bool(robust.converged[0]) or not bool(gauss.converged[0]) else gauss
+    if c is None:
+        fit = _smoothed_core(*core_args, no_huber, start, *settings)[0]
+    else:
+        fit = _smoothed_core(*core_args, c, start, *settings)[0]
+        if not bool(fit.converged[0]):
+            # should the robust solve not converge, the Gaussian solution is returned rather
+            # than an unconverged one
+            gauss = _smoothed_core(*core_args, no_huber, start, *settings)[0]
+            fit = gauss if bool(gauss.converged[0]) else fit
     fit = fit[:num]
     fit = _add_unresolved_motion(fit, init_pose, per_cov, big, usable)
     if correlated_noise:
@@ -611,6 +638,49 @@ def _finish(fit: PoseFit, centroid, sigma, h_unit) -> PoseFit:
                        (pose, cov, status, fit.smoothing / h_unit**3))
 
 
+def _tangent_covariance(y, cov_y):
+    """Marginal covariances of the increments `y` mapped to the left-perturbation tangent of
+    the poses `base.retract(y)` (the `PoseFit` convention) by the left Jacobian."""
+    jl = jax.vmap(lambda phi: jax.vmap(lambda e: _left_jacobian_apply(phi, e), out_axes=1)(
+        jnp.eye(3, dtype=phi.dtype)))(y[:, :3])
+    big = jnp.zeros(y.shape[:1] + (6, 6), y.dtype).at[:, :3, :3].set(jl).at[:, 3:, 3:].set(
+        jnp.eye(3, dtype=y.dtype))
+    return jnp.einsum("tij,tjk,tlk->til", big, cov_y, big)
+
+
+@eqx.filter_jit
+def _linear_model(base, markers, pixels, weights, cam, inv_sigma, times, frame, huber, real, y):
+    """The Gauss–Newton model of the Gaussian problem at `y`, for a unit prior density: the
+    Jacobian's blocks (`_band_from_jacobian`) and the residuals. The prior's rows scale as
+    `1/√q` per DOF, so `_model_solution` solves this model for any `q` without linearising
+    again."""
+    ones = jnp.ones((6,), y.dtype)
+    args = (base, markers, pixels, weights, cam, inv_sigma, times, frame, ones, huber, None,
+            real)
+    res, jvp = jax.linearize(lambda v: _residuals(v, args), y)
+    op = lx.FunctionLinearOperator(jvp, jax.eval_shape(lambda: y))
+    frames, prior = _band_from_jacobian(op, y.shape[0], y.dtype)
+    return frames, prior, res
+
+
+@eqx.filter_jit
+def _model_solution(frames, prior, res, base, y_lin, sqrt_q, times, frame):
+    """One Gauss–Newton step of the Gaussian problem with densities `q = sqrt_q²` from the
+    model `_linear_model` built at `y_lin`: the increments, poses, their marginal covariances
+    (`PoseFit` tangent), the normalised accelerations and whether the solve is finite."""
+    num = y_lin.shape[0]
+    solver = BandedSequenceSolver(num)
+    state = factor_least_squares(frames, prior / sqrt_q[:, None], num)
+    step, result, _ = solver.compute(state, {"frames": res["frames"],
+                                             "prior": res["prior"] / sqrt_q}, {})
+    y = y_lin - step
+    cov = _tangent_covariance(y, solver.marginal_covariances(state))
+    poses = base.retract(y)
+    acc = _prior_residuals(poses, times, frame, sqrt_q)
+    ok = (result == lx.RESULTS.successful) & jnp.all(jnp.isfinite(cov))
+    return y, poses, cov, acc, ok
+
+
 @eqx.filter_jit
 def _smoothed_core(base, markers, pixels, weights, cam, inv_sigma, times, frame, sqrt_q, huber,
                    prior_huber, y0, usable, real, max_steps, rtol, atol):
@@ -629,12 +699,7 @@ def _smoothed_core(base, markers, pixels, weights, cam, inv_sigma, times, frame,
     _, jvp = jax.linearize(lin_fn, jax.lax.stop_gradient(y))
     op = lx.FunctionLinearOperator(jvp, jax.eval_shape(lambda: y))
     state = solver_lin.init(op, {})
-    cov_y = solver_lin.marginal_covariances(state)
-    jl = jax.vmap(lambda phi: jax.vmap(lambda e: _left_jacobian_apply(phi, e), out_axes=1)(
-        jnp.eye(3, dtype=phi.dtype)))(y[:, :3])
-    big = jnp.zeros((num, 6, 6), y.dtype).at[:, :3, :3].set(jl).at[:, 3:, 3:].set(
-        jnp.eye(3, dtype=y.dtype))
-    cov = jnp.einsum("tij,tjk,tlk->til", big, cov_y, big)
+    cov = _tangent_covariance(y, solver_lin.marginal_covariances(state))
 
     res = jax.vmap(lambda p, px, w: linearise(p, markers, px, w, cam).residuals())(
         poses, pixels, weights)
