@@ -21,7 +21,8 @@ femur with its first `--beads` beads (`body.subset(range(k))`), Gaussian centroi
 
 The machine's load average is printed before and after (other jobs skew the timings).
 
-Targets: best time at 10,000 frames <= 2 s; time(10k) / time(1k) <= 12 (O(T) scaling).
+Targets (issue 10): best time at 10,000 frames <= 1 s in the default mode; time(10k) / time(1k)
+<= 12 (O(T) scaling).
 Run `python benchmarks/bench_smooth.py --help`.
 """
 
@@ -162,7 +163,7 @@ def main(argv=None):
     if 1000 in by and 10000 in by:
         t1, t10 = by[1000]["sm_best"], by[10000]["sm_best"]
         f1, f10 = by[1000]["fx_best"], by[10000]["fx_best"]
-        print(f"time(10k) = {t10:.3f} s (target <= 2 s: {'met' if t10 <= 2 else 'MISSED'})")
+        print(f"time(10k) = {t10:.3f} s (target <= 1 s: {'met' if t10 <= 1 else 'MISSED'})")
         print(f"time(1k)  = {t1:.3f} s")
         print(f"ratio     = {t10 / t1:.1f} (target <= 12: "
               f"{'met' if t10 / t1 <= 12 else 'MISSED'}); same q fixed: {f10 / f1:.1f}; "

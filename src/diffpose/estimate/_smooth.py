@@ -412,11 +412,11 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
             is bridged by the prior and reported `INTERPOLATED`.
         huber: optional Huber threshold (in units of σ) on each marker's residual distance, to
             down-weight outlier centroids.
-        prior_huber: `"auto"` (default): a Gaussian pass, then a Huber loss on the prior's
-            normalised accelerations with a threshold of 3 robust SDs (per DOF, at least 3
-            prior SDs) of that pass, so that impacts and abrupt reversals are not flattened
-            (if that pass does not converge the Gaussian one is returned); a number (or 6) sets the
-            threshold in units of the prior's SD; `None` keeps the prior Gaussian (one pass).
+        prior_huber: `"auto"` (default): a Huber loss on the prior's normalised
+            accelerations with a threshold of 3 robust SDs (per DOF, at least 3 prior SDs) of
+            the Gaussian solution's, so that impacts and abrupt reversals are not flattened
+            (if that solve does not converge the Gaussian one is returned); a number (or 6)
+            sets the threshold in units of the prior's SD; `None` keeps the prior Gaussian.
         correlated_noise: widen the covariances for centroid errors that are correlated in
             time (estimated from the autocorrelation of the per-frame residuals; see
             `_inflate_for_correlated_noise`). White noise leaves them unchanged.
