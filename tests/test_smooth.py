@@ -120,7 +120,10 @@ def test_sharp_motion_is_not_flattened(knee):
     assert np.abs(err[near, 3]).max() < 10 * np.abs(err0[near, 3]).max() + 0.05
 
 
-def test_gradient_through_smoother(knee):
+@pytest.mark.parametrize("prior_huber", ["auto", 0.3])
+def test_gradient_through_smoother(knee, prior_huber):
+    # 0.3 prior SDs: most accelerations in the loss's linear part, where the robust
+    # residuals' Newton curvature differs most from Gauss-Newton on the square root
     seq, body, px = knee
     g = seq.geometry
     px, times = px[:12], seq.times_s[:12]
@@ -128,7 +131,8 @@ def test_gradient_through_smoother(knee):
     f0 = dp.solve_sequence(body, px, g, sigma_px=SIGMA)
 
     def out(p):
-        fit = dp.solve_smoothed(body, p, g, times_s=times, smoothing=q, sigma_px=SIGMA, init=f0)
+        fit = dp.solve_smoothed(body, p, g, times_s=times, smoothing=q, sigma_px=SIGMA, init=f0,
+                                prior_huber=prior_huber)
         return fit.pose.translation_mm[5]
 
     jac = np.asarray(jax.jacrev(out)(jnp.asarray(px)))
@@ -138,6 +142,34 @@ def test_gradient_through_smoother(knee):
         e[idx] = h
         fd = (np.asarray(out(px + e)) - np.asarray(out(px - e))) / (2 * h)
         np.testing.assert_allclose(jac[(slice(None),) + idx], fd, rtol=1e-4, atol=1e-9)
+
+
+def test_newton_huber_has_the_pseudo_huber_derivatives():
+    # the robust prior's residuals g: value and derivatives as JAX sees them must give the
+    # gradient (g g' = ½ρ'), the Gauss-Newton matrix (g'² = ½ρ''), the Hessian of ½g² (the
+    # implicit adjoint's) and the derivative of the gradient with respect to c of the
+    # pseudo-Huber cost ½ρ(r) = c² (√(1 + (r/c)²) - 1)
+    from diffpose.estimate._smooth import _newton_huber
+
+    half_rho = lambda r, c: c**2 * (jnp.sqrt(1 + (r / c) ** 2) - 1)  # noqa: E731
+    half_g2 = lambda r, c: 0.5 * _newton_huber(r, c) ** 2  # noqa: E731
+    for r in (-7.0, -1.3, 0.0, 0.4, 2.0, 25.0):
+        for c in (0.5, 3.0):
+            r_, c_ = jnp.asarray(r), jnp.asarray(c)
+            np.testing.assert_allclose(jax.grad(half_g2)(r_, c_), jax.grad(half_rho)(r_, c_),
+                                       rtol=1e-12, atol=1e-14)
+            np.testing.assert_allclose(jax.grad(_newton_huber)(r_, c_) ** 2,
+                                       jax.hessian(half_rho)(r_, c_), rtol=1e-12)
+            np.testing.assert_allclose(jax.hessian(half_g2)(r_, c_),
+                                       jax.hessian(half_rho)(r_, c_), rtol=1e-12)
+            np.testing.assert_allclose(
+                jax.grad(jax.grad(half_g2), argnums=1)(r_, c_),
+                jax.grad(jax.grad(half_rho), argnums=1)(r_, c_), rtol=1e-10, atol=1e-14)
+    # c = inf: the identity (the Gaussian prior)
+    r = jnp.linspace(-5.0, 5.0, 11)
+    np.testing.assert_array_equal(_newton_huber(r, jnp.inf), r)
+    np.testing.assert_array_equal(jax.vmap(jax.grad(_newton_huber))(r, jnp.full(11, jnp.inf)),
+                                  np.ones(11))
 
 
 def test_bad_input(knee):

@@ -42,16 +42,41 @@ def _world_rotvec_increments(q_from, q_to):
     return _so3.rotvec_from_quat(_so3.quat_multiply(q_to, _so3.quat_conjugate(q_from)))
 
 
+@jax.custom_jvp
+def _newton_huber(r, c):
+    """Residuals whose least squares is the pseudo-Huber loss `ρ_c(r) = 2c² (√(1 + (r/c)²) - 1)`
+    (quadratic below `c`, linear above; smooth, so that Gauss–Newton converges instead of
+    oscillating at the kink of the plain Huber loss), with the curvature of Newton's method.
+
+    Gauss–Newton on `√ρ` (the obvious residual) over-estimates the curvature where the loss is
+    linear and converges linearly (a robust pass needed 8 steps at 10,000 frames). Here the
+    value is `g = ½ρ'/√(½ρ'')` and the derivative JAX sees is `√(½ρ'')` (Triggs et al.,
+    Bundle adjustment — a modern synthesis, 2000, §4.3, for a scalar residual): the gradient
+    `Σ g g' ∇r = Σ ½ρ' ∇r` and the Gauss–Newton matrix `Σ ½ρ'' ∇r ∇rᵀ` are those of the
+    pseudo-Huber cost, so the minimiser is the same and the steps are Newton's (4 at 10,000
+    frames). The scale `√(½ρ'')` is held constant inside the derivative, so that second
+    derivatives (the implicit adjoint's Hessian) are also the pseudo-Huber cost's. `c = inf`
+    is the identity (a Gaussian prior)."""
+    return r * (1.0 + (r / c) ** 2) ** 0.25
+
+
+@_newton_huber.defjvp
+def _newton_huber_jvp(primals, tangents):
+    r, c = primals
+    dr, dc = tangents
+    x2 = (r / c) ** 2
+    scale = jax.lax.stop_gradient((1.0 + x2) ** -0.75)  # √(½ρ''(r))
+    # d/dc chosen so that d(g g')/dc = ∂(½ρ')/∂c = r x² (1 + x²)^(-3/2) / c
+    by_c = jax.lax.stop_gradient(r * x2 * (1.0 + x2) ** -0.75 / c)
+    return _newton_huber(r, c), scale * dr + by_c * dc
+
+
 def _huber_scale(r, c):
-    """Residual components mapped so that their square is the pseudo-Huber loss
-    `ρ_c(r) = 2c² (√(1 + (r/c)²) - 1)` (quadratic below `c`, linear above; smooth, so that
-    Gauss–Newton converges instead of oscillating at the kink of the plain Huber loss)."""
+    """The prior's normalised accelerations `r` under the pseudo-Huber loss of threshold `c`
+    (`None`: Gaussian): see `_newton_huber`."""
     if c is None:
         return r
-    x2 = (r / c) ** 2
-    # √ρ / |r| = c √(2 (√(1+x²) - 1)) / |r|, written without cancellation for small x
-    ratio = jnp.sqrt(2.0 / (jnp.sqrt(1.0 + x2) + 1.0))
-    return r * ratio
+    return _newton_huber(r, jnp.broadcast_to(c, r.shape))
 
 
 def _prior_residuals(poses: Pose, times, frame, sqrt_q, prior_huber=None):
