@@ -182,3 +182,19 @@ def test_invariant_to_straight_lines_and_time_unit():
     # nor the order of the series (each DOF is its own problem)
     perm = rng.permutation(num)
     np.testing.assert_allclose(_select(z[perm], var[perm], times), q[perm], rtol=1e-12)
+
+
+def test_dof_without_data_gets_a_finite_moderate_strength():
+    # a DOF whose every variance is inf (no frame measures it) has no likelihood: it must get
+    # a finite, moderate density (the raw scale), not the 1e8 stiffness floor divided by a
+    # zero precision (~1e293), while the other DOFs are unaffected
+    rng = np.random.default_rng(4)
+    t = _times(rng, NUM_FRAMES)
+    z = _model_series(rng, t, 2.0, 2) + rng.normal(size=(2, NUM_FRAMES)) * 0.01
+    var = np.full((2, NUM_FRAMES), 1e-4)
+    q_ref = np.asarray(_strength.select_strength(jnp.asarray(z), jnp.asarray(var),
+                                                 jnp.asarray(t)))
+    var[1] = np.inf
+    q = np.asarray(_strength.select_strength(jnp.asarray(z), jnp.asarray(var), jnp.asarray(t)))
+    assert q[0] == pytest.approx(q_ref[0], rel=1e-12)
+    assert np.isfinite(q[1]) and q[1] == 1.0

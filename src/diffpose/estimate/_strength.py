@@ -14,8 +14,9 @@ so every evaluation is one O(T) banded Cholesky (`lax.scan`); all DOFs and all g
 `q` run in the same scan. The maximiser is found on a log grid and refined by a parabola
 through the best three points. A DOF that does not move has its likelihood maximised at
 `q → 0`; `q` is floored where the prior is 10⁸ times stiffer than the best-measured frame,
-which already makes that DOF's track a straight line. (The same criterion as generalised maximum likelihood for
-smoothing splines, Wahba 1985.)
+which already makes that DOF's track a straight line. A DOF with no finite variance at all gets
+the raw scale. (The same criterion as generalised maximum likelihood for smoothing splines,
+Wahba 1985.)
 """
 
 from __future__ import annotations
@@ -122,5 +123,10 @@ def select_strength(z, var, times):
     best = jnp.where(jnp.any(jnp.isfinite(ll), axis=1), best, 0.0)
     # Beyond a prior-to-data stiffness ratio of 1e8 the track is a straight line already; a
     # stiffer prior only costs the nonlinear solve its precision (float64 round-off).
-    q_floor = jnp.max(a0) / (1e8 * jnp.maximum(jnp.max(r, axis=1), 1e-300))
-    return jnp.maximum(raw * 10.0**best, q_floor)
+    has_data = jnp.any(r > 0, axis=1)
+    q_floor = jnp.max(a0) / (1e8 * jnp.where(has_data, jnp.max(r, axis=1), 1.0))
+    # A DOF without a single finite variance has no likelihood to maximise and no data scale:
+    # it gets the grid's centre (the raw scale, 1 in the units of the series per unit of
+    # time³ when there are no second differences either), not the floor, which would then be
+    # ~1e293 (no prior at all on a DOF the data do not determine)
+    return jnp.where(has_data, jnp.maximum(raw * 10.0**best, q_floor), raw)
