@@ -135,7 +135,11 @@ def _interpolate_base(pose: Pose, usable: np.ndarray, times: np.ndarray) -> Pose
     nxt = np.where(usable, np.arange(times.size), nxt)
     span = times[nxt] - times[prev]
     frac = np.where(span > 0, (times - times[prev]) / np.where(span > 0, span, 1.0), 0.0)
-    frac = np.clip(frac, 0.0, 1.0)
+    return _interpolate_between(pose, prev, nxt, np.clip(frac, 0.0, 1.0))
+
+
+@jax.jit
+def _interpolate_between(pose: Pose, prev, nxt, frac) -> Pose:
     qa, qb = pose.quaternion_wxyz[prev], pose.quaternion_wxyz[nxt]
     inc = _world_rotvec_increments(qa, qb) * frac[:, None]
     quat = _so3.quat_multiply(_so3.quat_from_rotvec(inc), qa)
@@ -144,6 +148,7 @@ def _interpolate_base(pose: Pose, usable: np.ndarray, times: np.ndarray) -> Pose
     return Pose(quat, trans)
 
 
+@jax.jit
 def _unwrapped_coordinates(pose: Pose, frame):
     """Per-DOF series `(6, T)` on the detector axes: rotation as the integrated world-frame
     increments (so that it has no ±π jumps), translation as is."""
@@ -210,6 +215,7 @@ def _skew(a):
                       jnp.stack([-a[..., 1], a[..., 0], z], -1)], -2)
 
 
+@jax.jit
 def _origin_jacobian(pose: Pose, offset_body):
     """`J (…,6,6)` with `(δω, δt) = J (δω, δt')`: the `PoseFit` tangent of a pose from the
     tangent of the same body with its origin moved to `offset_body` (`t' = t + R c`)."""
@@ -220,6 +226,7 @@ def _origin_jacobian(pose: Pose, offset_body):
                             jnp.concatenate([_skew(a), eye], -1)], -2)
 
 
+@jax.jit
 def _move_origin(pose: Pose, offset_body) -> Pose:
     """The same physical pose for the body frame whose origin is at `offset_body` (old body
     coordinates), axes unchanged: `t' = t + R c`."""
@@ -239,11 +246,25 @@ _SCATTER_FLOOR = 0.25
 _MIN_PRIOR_GAIN = 2.0
 
 
+@jax.jit
+def _canonical_inputs(pose: Pose, covariance, centroid, frame):
+    """The per-frame poses with the body origin moved to the beads' centroid, and their
+    covariances in that body frame's tangent on the detector axes."""
+    dtype = centroid.dtype
+    moved = _move_origin(Pose(pose.quaternion_wxyz.astype(dtype),
+                              pose.translation_mm.astype(dtype)), centroid)
+    jinv = _origin_jacobian(moved, -centroid)  # canonical tangent from the user's
+    cov_c = jnp.einsum("tij,tjk,tlk->til", jinv, covariance.astype(dtype), jinv)
+    big = _detector_block(frame)
+    return moved, jnp.einsum("ij,tjk,lk->til", big, cov_c, big)
+
+
 def _detector_block(frame):
     zero = jnp.zeros((3, 3), frame.dtype)
     return jnp.block([[frame, zero], [zero, frame]])
 
 
+@jax.jit
 def _scatter_terms(pose: Pose, covariance, per_frame: Pose, per_cov, big, usable):
     """Per frame and DOF (detector axes): `d = z - x̂` (per-frame minus smoothed pose), the
     per-frame and smoothed variances `S`, `P`, the variance `S - P` that `d` has if the prior
@@ -318,15 +339,20 @@ def _add_unresolved_motion(fit: PoseFit, per_frame: Pose, per_cov, big, usable):
     poses."""
     if int(np.sum(usable)) < 10:
         return fit
-    d, _, _, expect, ok = _scatter_terms(fit.pose, fit.covariance, per_frame, per_cov, big,
-                                         usable)
+    cov = _with_unresolved_motion(fit.pose, fit.covariance, per_frame, per_cov, big, usable)
+    return eqx.tree_at(lambda f: f.covariance, fit, cov)
+
+
+@jax.jit
+def _with_unresolved_motion(pose, covariance, per_frame, per_cov, big, usable):
+    d, _, _, expect, ok = _scatter_terms(pose, covariance, per_frame, per_cov, big, usable)
     cnt = jnp.maximum(jnp.sum(ok), 1)
     e = jnp.sum(jnp.where(ok[:, None], expect, 0.0), 0) / cnt
     excess = jnp.sum(jnp.where(ok[:, None], d**2, 0.0), 0) / cnt - e
     tau2 = jnp.maximum(excess, 0.0)
-    big = jnp.asarray(big, fit.covariance.dtype)
+    big = jnp.asarray(big, covariance.dtype)
     add = big.T @ jnp.diag(tau2) @ big  # world axes
-    return eqx.tree_at(lambda f: f.covariance, fit, fit.covariance + add)
+    return covariance + add
 
 
 def _noise_autocorrelation(residuals_px, ok, max_lag):
@@ -388,8 +414,14 @@ def _inflate_for_correlated_noise(fit: PoseFit, init: PoseFit, usable, per_cov, 
     se = np.sqrt(np.sum(basis**2 / np.maximum(num_pairs, 1))) / max(np.sum(basis**2), 1e-300)
     if phi <= 3.0 * se:
         return fit
-    bigj = jnp.asarray(big, fit.covariance.dtype)
-    post = jnp.einsum("ij,tjk,lk->til", bigj, fit.covariance, bigj)
+    cov = _widened(fit.covariance, per_cov, big, phi, a)
+    return eqx.tree_at(lambda f: f.covariance, fit, cov)
+
+
+@jax.jit
+def _widened(covariance, per_cov, big, phi, a):
+    bigj = jnp.asarray(big, covariance.dtype)
+    post = jnp.einsum("ij,tjk,lk->til", bigj, covariance, bigj)
     s_dd = jnp.diagonal(jnp.asarray(per_cov), axis1=1, axis2=2)
     p_dd = jnp.diagonal(post, axis1=1, axis2=2)
     length = jnp.where(jnp.isfinite(s_dd) & (p_dd > 0), s_dd / jnp.where(p_dd > 0, p_dd, 1.0),
@@ -400,8 +432,7 @@ def _inflate_for_correlated_noise(fit: PoseFit, init: PoseFit, usable, per_cov, 
     gain = 1.0 + 2.0 * phi * jnp.clip(geo - tail, 0.0, None)  # (T, 6), detector axes
     # D C D on the detector axes, back to world axes: Bᵀ D B C Bᵀ D B
     m = jnp.einsum("ji,tj,jk->tik", bigj, jnp.sqrt(gain), bigj)
-    cov = jnp.einsum("tij,tjk,tlk->til", m, fit.covariance, m)
-    return eqx.tree_at(lambda f: f.covariance, fit, cov)
+    return jnp.einsum("tij,tjk,tlk->til", m, covariance, m)
 
 
 # statuses of the per-frame solve whose pose is a measurement worth keeping; every other
@@ -530,17 +561,15 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
     tau = (times - times[0]) / h_unit
     centroid = jnp.asarray(np.asarray(body.markers_mm, float).mean(0), dtype)
     markers = body.markers_mm.astype(dtype) - centroid
-    init_pose = _move_origin(Pose(init.pose.quaternion_wxyz.astype(dtype),
-                                  init.pose.translation_mm.astype(dtype)), centroid)
+    init_pose, per_cov = _canonical_inputs(init.pose, init.covariance, centroid,
+                                           geometry.detector_frame().astype(dtype))
+    per_cov = np.asarray(per_cov)  # detector axes
     base_ok = usable & (init_status == Status.OK)
     base = _interpolate_base(init_pose, base_ok if base_ok.sum() >= 2 else usable, times)
     visible = np.asarray(jnp.all(jnp.isfinite(px), -1)) & user_mask
     weights = (visible & usable[:, None])
     frame = geometry.detector_frame().astype(dtype)
-    jinv = _origin_jacobian(init_pose, -centroid)  # canonical tangent from the user's
-    cov_c = jnp.einsum("tij,tjk,tlk->til", jinv, init.covariance.astype(dtype), jinv)
     big = _detector_block(frame)
-    per_cov = np.asarray(jnp.einsum("ij,tjk,lk->til", big, cov_c, big))  # detector axes
     if q_user is None:
         var = np.diagonal(per_cov, axis1=1, axis2=2).T
         var = np.where(usable[None] & np.isfinite(var), var, np.inf)
@@ -555,12 +584,7 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
     pad = size - num
     if pad:
         tau = np.concatenate([tau, tau[-1] + np.arange(1, pad + 1)])
-        last = base[num - 1]
-        base = Pose(jnp.concatenate([base.quaternion_wxyz,
-                                     jnp.tile(last.quaternion_wxyz[None], (pad, 1))]),
-                    jnp.concatenate([base.translation_mm,
-                                     jnp.tile(last.translation_mm[None], (pad, 1))]))
-        px = jnp.concatenate([px, jnp.zeros((pad, n, 2), dtype)])
+        base, px = _pad_sequence(base, px, pad)
         weights = np.concatenate([weights, np.zeros((pad, n), bool)])
         usable_p = np.concatenate([usable, np.zeros(pad, bool)])
     else:
@@ -625,9 +649,7 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
         # only linearly. Never below 3 prior SDs: a prior weaker than the data has normalised
         # accelerations far below 1, and a Huber threshold there would turn it into an L1
         # prior everywhere
-        acc = acc_m if bool(ok_m) else jnp.zeros_like(acc_m)
-        robust_sd = 1.4826 * jnp.median(jnp.abs(acc[: max(num - 2, 1)]), axis=0)
-        c = 3.0 * jnp.maximum(robust_sd, 1.0)
+        c = _huber_threshold(acc_m, ok_m, max(num - 2, 1))
     elif prior_huber is not None:
         c = jnp.broadcast_to(jnp.asarray(prior_huber, dtype), (6,))
     else:
@@ -641,13 +663,39 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
             # than an unconverged one
             gauss = _smoothed_core(*core_args, no_huber, start, *settings)[0]
             fit = gauss if bool(gauss.converged[0]) else fit
-    fit = fit[:num]
+    fit = _unpad(fit, num)
     fit = _add_unresolved_motion(fit, init_pose, per_cov, big, usable)
     if correlated_noise:
         fit = _inflate_for_correlated_noise(fit, init, usable, per_cov, big)
     return _finish(fit, centroid, sigma, h_unit)
 
 
+@eqx.filter_jit
+def _pad_sequence(base: Pose, pixels, pad: int):
+    """`pad` frames after the last: its base pose, no pixels."""
+    last = base[-1]
+    base = Pose(jnp.concatenate([base.quaternion_wxyz,
+                                 jnp.tile(last.quaternion_wxyz[None], (pad, 1))]),
+                jnp.concatenate([base.translation_mm,
+                                 jnp.tile(last.translation_mm[None], (pad, 1))]))
+    return base, jnp.concatenate([pixels, jnp.zeros((pad,) + pixels.shape[1:], pixels.dtype)])
+
+
+@eqx.filter_jit
+def _huber_threshold(acc, ok, num: int):
+    """3 robust SDs (1.4826 MAD) per DOF of the first `num` normalised accelerations, never
+    below 3 (zeros where the model could not be solved)."""
+    acc = jnp.where(ok, acc, 0.0)
+    robust_sd = 1.4826 * jnp.median(jnp.abs(acc[:num]), axis=0)
+    return 3.0 * jnp.maximum(robust_sd, 1.0)
+
+
+@eqx.filter_jit
+def _unpad(fit: PoseFit, num: int) -> PoseFit:
+    return fit[:num]
+
+
+@jax.jit
 def _finish(fit: PoseFit, centroid, sigma, h_unit) -> PoseFit:
     """Back to the user's body frame and time unit; the residual test on every frame."""
     pose = _move_origin(fit.pose, -centroid)
