@@ -1,8 +1,14 @@
 import os
 
-import jax
-import numpy as np
-import pytest
+# As the `diffpose` command does (diffpose/_cache.py): XLA's CPU fusion emitters off, which
+# cuts the compile time that dominates this suite by ~35% (set before any JAX computation)
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_cpu_use_fusion_emitters=false").strip()
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

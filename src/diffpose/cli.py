@@ -509,6 +509,9 @@ def main(argv=None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help(sys.stderr)
         return 2
+    from ._cache import use_fast_cpu_compile
+
+    use_fast_cpu_compile()  # before the first JAX computation: compiles ~35% faster
     if os.environ.get("DIFFPOSE_NO_CACHE", "") in ("", "0"):
         from ._cache import enable_compilation_cache
 
