@@ -5,10 +5,10 @@ frame) and residuals `{"frames": (T, m), "prior": (T-2, 6)}`: frame `t`'s reproj
 depend on `y[t]` only, prior residual `k` on `y[k], y[k+1], y[k+2]`. So the Jacobian has at most
 three non-zero blocks per row block and columns of frames `t ≡ c (mod 3)` never share a row:
 6 JVPs recover the frame blocks and 18 coloured JVPs of the prior part (`J @ P_c`, one per
-colour and coordinate) the prior blocks. The normal
-matrix `JᵀJ` is then block-pentadiagonal (half-bandwidth 2 frames) and is factorised as a
-block-tridiagonal matrix of super-blocks of 4 frames (24 × 24) by a `lax.scan` — linear time and
-memory, no dense `6T × 6T` matrix anywhere.
+colour and coordinate) the prior blocks. The normal matrix `JᵀJ` is then block-pentadiagonal
+(half-bandwidth 2 frames) and is factorised as a block-tridiagonal matrix of super-blocks of
+`SUPER` = 2 frames (12 × 12; 4 frames of 24 × 24 took as long) by a `lax.scan` — linear time
+and memory, no dense `6T × 6T` matrix anywhere.
 
 The same solver handles the square symmetric operator that optimistix' implicit adjoint hands
 it (the Hessian of the least-squares cost, same band): there 30 probes with colours `t mod 5`
@@ -86,7 +86,7 @@ def _band_from_square(operator, num_frames, dtype):
 
 
 def _super_blocks(b0, b1, b2):
-    """Block-tridiagonal form: `D (S,24,24)`, `E (S,24,24)` = coupling of super-block s to s+1."""
+    """Block-tridiagonal form: `D (S,n,n)`, `E (S,n,n)` (`n = 6 SUPER`) = coupling of super-block s to s+1."""
     t = b0.shape[0]
     s = -(-t // SUPER)
     pad = s * SUPER - t
@@ -132,7 +132,7 @@ def block_tridiagonal_cholesky(d, e):
 
 
 def block_tridiagonal_solve(lowers, cs, rhs):
-    """Solve `L Lᵀ x = rhs` with `rhs (S, 24)`."""
+    """Solve `L Lᵀ x = rhs` with `rhs (S, n)`."""
     tri = jax.scipy.linalg.solve_triangular
 
     def fwd(y_prev, inputs):
@@ -153,7 +153,7 @@ def block_tridiagonal_solve(lowers, cs, rhs):
 
 
 def block_tridiagonal_marginals(lowers, cs):
-    """Diagonal blocks `(S, 24, 24)` of `A⁻¹` from its factor, by the backward recursion
+    """Diagonal blocks `(S, n, n)` of `A⁻¹` from its factor, by the backward recursion
     `Σ_s = L_s^{-T} (I + C_{s+1}ᵀ Σ_{s+1} C_{s+1}) L_s^{-1}` (selected inversion)."""
     tri = jax.scipy.linalg.solve_triangular
     c_next = jnp.concatenate([cs[1:], jnp.zeros_like(cs[:1])])
