@@ -33,6 +33,7 @@ nav:
   - Getting started: index.md
   - The diffpose command (track, solve, batch, run.json): cli.md
   - Conventions: conventions.md
+  - Architecture: architecture.md
   - Core engine: core.md
   - Calibration: calibration.md
   - Multi-view calibration and distortion: multiview.md
