@@ -45,12 +45,10 @@ def child():
     out["solve_smoothed first call s"] = time.perf_counter() - t0
     big = dp.simulate.motion_case("knee", fps=250, duration_s=8, num_beads=6)
     pxb = dp.simulate.noisy_pixels(big, 0.15, seed=1)
-    for name, fn in (("solve_sequence 2,001 frames warm s",
-                      lambda: dp.solve_sequence(big.body, pxb, big.geometry)),):
-        jax.block_until_ready(fn())
-        t0 = time.perf_counter()
-        fb = jax.block_until_ready(fn())
-        out[name] = time.perf_counter() - t0
+    jax.block_until_ready(dp.solve_sequence(big.body, pxb, big.geometry))
+    t0 = time.perf_counter()
+    fb = jax.block_until_ready(dp.solve_sequence(big.body, pxb, big.geometry))
+    out["solve_sequence 2,001 frames warm s"] = time.perf_counter() - t0
     jax.block_until_ready(dp.solve_smoothed(big.body, pxb, big.geometry, times_s=big.times_s,
                                             init=fb))
     t0 = time.perf_counter()

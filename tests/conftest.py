@@ -1,18 +1,17 @@
 import os
 
-# As the `diffpose` command does (diffpose/_cache.py): XLA's CPU fusion emitters off, which
-# cuts the compile time that dominates this suite by ~35% (set before any JAX computation)
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + " --xla_cpu_use_fusion_emitters=false").strip()
-
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import jax
+import numpy as np
+import pytest
 
 jax.config.update("jax_enable_x64", True)
 
 import diffpose as dp  # noqa: E402
+
+# As the `diffpose` command does: XLA's CPU fusion emitters off, which cuts the compile time
+# that dominates this suite by ~35% (importing diffpose runs no JAX computation, so the flag
+# is still read when the backend starts)
+dp.use_fast_cpu_compile()
 
 # JAX's persistent compilation cache is off in the tests: with jax 0.10 its reads and writes
 # crashed xdist workers (segfault / abort inside compilation_cache.put/get_executable) when

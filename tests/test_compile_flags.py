@@ -1,31 +1,29 @@
-"""`diffpose._cache.use_fast_cpu_compile`: adds XLA's flag unless the user's XLA_FLAGS
-already set it either way, and keeps the user's other flags."""
+"""`dp.use_fast_cpu_compile`: adds XLA's flag unless the user's XLA_FLAGS already set it
+either way, and keeps the user's other flags."""
 
-from diffpose import _cache
+import os
+
+import diffpose as dp
+
+FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 
 def test_adds_the_flag_and_keeps_other_flags(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
-    assert _cache.use_fast_cpu_compile()
-    import os
-
+    assert dp.use_fast_cpu_compile()
     flags = os.environ["XLA_FLAGS"].split()
-    assert flags == ["--xla_force_host_platform_device_count=2", _cache.FAST_COMPILE_FLAG]
-    assert _cache.use_fast_cpu_compile()  # idempotent
+    assert flags == ["--xla_force_host_platform_device_count=2", FLAG]
+    assert dp.use_fast_cpu_compile()  # idempotent
     assert os.environ["XLA_FLAGS"].split() == flags
 
 
 def test_respects_the_users_choice(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
-    assert not _cache.use_fast_cpu_compile()
-    import os
-
+    assert not dp.use_fast_cpu_compile()
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
 
 
 def test_without_xla_flags(monkeypatch):
     monkeypatch.delenv("XLA_FLAGS", raising=False)
-    assert _cache.use_fast_cpu_compile()
-    import os
-
-    assert os.environ["XLA_FLAGS"] == _cache.FAST_COMPILE_FLAG
+    assert dp.use_fast_cpu_compile()
+    assert os.environ["XLA_FLAGS"] == FLAG

@@ -8,6 +8,7 @@ from . import io as io
 from . import pipeline as pipeline
 from . import simulate as simulate
 from ._cache import enable_compilation_cache as enable_compilation_cache
+from ._cache import use_fast_cpu_compile as use_fast_cpu_compile
 from .analysis import CalibrationBudget as CalibrationBudget
 from .analysis import Design as Design
 from .analysis import PosePrior as PosePrior

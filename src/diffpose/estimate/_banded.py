@@ -36,7 +36,7 @@ def _probes(num_frames, colours, dtype):
     return jnp.stack(out)
 
 
-def _band_from_jacobian(operator, num_frames, dtype):
+def band_from_jacobian(operator, num_frames, dtype):
     """Blocks of J: per-frame rows `(T, m, 6)` and prior rows `(T-2, 3, 6, 6)`."""
     # a frame's residuals depend on its own increment only: one probe per coordinate (all
     # frames at once) recovers their blocks; the prior rows need the 3 colours. Only the
@@ -86,7 +86,8 @@ def _band_from_square(operator, num_frames, dtype):
 
 
 def _super_blocks(b0, b1, b2):
-    """Block-tridiagonal form: `D (S,n,n)`, `E (S,n,n)` (`n = 6 SUPER`) = coupling of super-block s to s+1."""
+    """Block-tridiagonal form: `D (S,n,n)` and `E (S,n,n)` = coupling of super-block s to s+1
+    (`n = 6 SUPER`)."""
     t = b0.shape[0]
     s = -(-t // SUPER)
     pad = s * SUPER - t
@@ -180,7 +181,7 @@ class BandedState(eqx.Module):
 
 def factor_least_squares(frames, prior, num_frames) -> BandedState:
     """Factor `JᵀJ` of a Jacobian given by its blocks (`frames (T, m, 6)`, `prior
-    (T-2, 3, 6, 6)`, as `_band_from_jacobian` returns them)."""
+    (T-2, 3, 6, 6)`, as `band_from_jacobian` returns them)."""
     b0, b1, b2 = _normal_band(frames, prior, num_frames)
     d, e, _ = _super_blocks(b0, b1, b2)
     lowers, cs = block_tridiagonal_cholesky(d, e)
@@ -197,7 +198,7 @@ class BandedSequenceSolver(lx.AbstractLinearSolver):
         del options
         dtype = jax.tree_util.tree_leaves(operator.in_structure())[0].dtype
         if isinstance(operator.out_structure(), dict):
-            frames, prior = _band_from_jacobian(operator, self.num_frames, dtype)
+            frames, prior = band_from_jacobian(operator, self.num_frames, dtype)
             return factor_least_squares(frames, prior, self.num_frames)
         b0, b1, b2 = _band_from_square(operator, self.num_frames, dtype)
         d, e, _ = _super_blocks(b0, b1, b2)

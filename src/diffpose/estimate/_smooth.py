@@ -28,7 +28,7 @@ import optimistix as optx
 
 from ..geometry import Pose, RigidBody, XrayGeometry
 from ..geometry import _so3
-from ._banded import BandedSequenceSolver, _band_from_jacobian, factor_least_squares
+from ._banded import BandedSequenceSolver, band_from_jacobian, factor_least_squares
 from ._camera import Camera, linearise
 from ._fit import PoseFit, to_detector_frame
 from ._solve import _chi2_quantile, _left_jacobian_apply, padded_length, solve_sequence
@@ -44,9 +44,10 @@ def _world_rotvec_increments(q_from, q_to):
 
 @jax.custom_jvp
 def _newton_huber(r, c):
-    """Residuals whose least squares is the pseudo-Huber loss `ρ_c(r) = 2c² (√(1 + (r/c)²) - 1)`
-    (quadratic below `c`, linear above; smooth, so that Gauss–Newton converges instead of
-    oscillating at the kink of the plain Huber loss), with the curvature of Newton's method.
+    """Residuals whose least squares is the pseudo-Huber loss
+    `ρ_c(r) = 2c² (√(1 + (r/c)²) - 1)` (quadratic below `c`, linear above; smooth, so that
+    Gauss–Newton converges instead of oscillating at the kink of the plain Huber loss), with
+    the curvature of Newton's method.
 
     Gauss–Newton on `√ρ` (the obvious residual) over-estimates the curvature where the loss is
     linear and converges linearly (a robust pass needed 8 steps at 10,000 frames). Here the
@@ -561,14 +562,13 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
     tau = (times - times[0]) / h_unit
     centroid = jnp.asarray(np.asarray(body.markers_mm, float).mean(0), dtype)
     markers = body.markers_mm.astype(dtype) - centroid
-    init_pose, per_cov = _canonical_inputs(init.pose, init.covariance, centroid,
-                                           geometry.detector_frame().astype(dtype))
+    frame = geometry.detector_frame().astype(dtype)
+    init_pose, per_cov = _canonical_inputs(init.pose, init.covariance, centroid, frame)
     per_cov = np.asarray(per_cov)  # detector axes
     base_ok = usable & (init_status == Status.OK)
     base = _interpolate_base(init_pose, base_ok if base_ok.sum() >= 2 else usable, times)
     visible = np.asarray(jnp.all(jnp.isfinite(px), -1)) & user_mask
     weights = (visible & usable[:, None])
-    frame = geometry.detector_frame().astype(dtype)
     big = _detector_block(frame)
     if q_user is None:
         var = np.diagonal(per_cov, axis1=1, axis2=2).T
@@ -579,7 +579,7 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
         q_tau = q_user * h_unit**3  # per unit of times_s -> per median interval
 
     # pad to the compile bucket of solve_sequence with frames that carry no markers after the
-    # last one: they are free to follow the prior's extrapolation and change nothing else
+    # last one (pinned to the last base pose and left out of the prior: `_residuals`)
     size = padded_length(num)
     pad = size - num
     if pad:
@@ -655,13 +655,13 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
     else:
         c = None
     if c is None:
-        fit = _smoothed_core(*core_args, no_huber, start, *settings)[0]
+        fit = _smoothed_core(*core_args, no_huber, start, *settings)
     else:
-        fit = _smoothed_core(*core_args, c, start, *settings)[0]
+        fit = _smoothed_core(*core_args, c, start, *settings)
         if not bool(fit.converged[0]):
             # should the robust solve not converge, the Gaussian solution is returned rather
             # than an unconverged one
-            gauss = _smoothed_core(*core_args, no_huber, start, *settings)[0]
+            gauss = _smoothed_core(*core_args, no_huber, start, *settings)
             fit = gauss if bool(gauss.converged[0]) else fit
     fit = _unpad(fit, num)
     fit = _add_unresolved_motion(fit, init_pose, per_cov, big, usable)
@@ -724,7 +724,7 @@ def _tangent_covariance(y, cov_y):
 @eqx.filter_jit
 def _linear_model(base, markers, pixels, weights, cam, inv_sigma, times, frame, huber, real, y):
     """The Gauss–Newton model of the Gaussian problem at `y`, for a unit prior density: the
-    Jacobian's blocks (`_band_from_jacobian`) and the residuals. The prior's rows scale as
+    Jacobian's blocks (`band_from_jacobian`) and the residuals. The prior's rows scale as
     `1/√q` per DOF, so `_model_solution` solves this model for any `q` without linearising
     again."""
     ones = jnp.ones((6,), y.dtype)
@@ -732,7 +732,7 @@ def _linear_model(base, markers, pixels, weights, cam, inv_sigma, times, frame, 
             real)
     res, jvp = jax.linearize(lambda v: _residuals(v, args), y)
     op = lx.FunctionLinearOperator(jvp, jax.eval_shape(lambda: y))
-    frames, prior = _band_from_jacobian(op, y.shape[0], y.dtype)
+    frames, prior = band_from_jacobian(op, y.shape[0], y.dtype)
     return frames, prior, res
 
 
@@ -782,7 +782,6 @@ def _smoothed_core(base, markers, pixels, weights, cam, inv_sigma, times, frame,
     status = jnp.where(usable, Status.OK, Status.INTERPOLATED).astype(jnp.int32)
     status = jnp.where(converged, status, Status.NOT_CONVERGED)
     nan = jnp.asarray(jnp.nan, y.dtype)
-    acc = _prior_residuals(poses, times, frame, sqrt_q)  # normalised, before any Huber
     fit = PoseFit(
         pose=poses,
         status=status,
@@ -798,4 +797,4 @@ def _smoothed_core(base, markers, pixels, weights, cam, inv_sigma, times, frame,
         alternative_cost=jnp.full((num,), nan),
         smoothing=sqrt_q**2,
     )
-    return fit, y, acc
+    return fit
