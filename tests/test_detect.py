@@ -219,3 +219,27 @@ def test_separable_log_filter_equals_the_kernel(size):
     direct = cv2.filter2D(img, cv2.CV_32F, log_kernel(size, 2.2),
                           borderType=cv2.BORDER_REPLICATE)
     np.testing.assert_allclose(_log_filter(img, size, 2.2), direct, atol=2e-3)
+
+
+def test_beads_larger_than_radius_px_are_measured_whole():
+    """A flat-topped (saturated) bead up to 1.6x the given radius_px: its plateau has several
+    noise maxima but no valley between them, so it must not be split into parts (which moved
+    one stylus ball's centroid by 3.9 px and lost the body in find_bodies)."""
+    geometry = dp.XrayGeometry.from_sid(1100.0, 0.2, (400, 400))
+    rng = np.random.default_rng(3)
+    grid = np.stack(np.meshgrid(np.linspace(-20, 20, 4), np.linspace(-20, 20, 4)), -1)
+    pts = np.concatenate([grid.reshape(-1, 2) + rng.uniform(-1, 1, (16, 2)),
+                          rng.uniform(740, 760, (16, 1))], axis=1)
+    body = dp.RigidBody(pts - pts.mean(0), 1.59 / 2, name="balls")
+    frames, truth = render_frames(geometry, [(body, dp.Pose.from_rotvec(np.zeros(3),
+                                                                        pts.mean(0)))],
+                                  ImagingParams(background="texture", exposure_s=0.0), seed=1)
+    tt = truth["balls"]
+    r_true = float(np.median(tt.radius_px))
+    # measured: at r/1.6 0.05-0.14 px (the refinement's background ring lies on the bead:
+    # find_bodies detects each bead size at its own radius), at r/1.3 and r ≤ 0.06 px
+    for radius, tol in ((r_true / 1.6, 0.25), (r_true / 1.3, 0.1), (r_true, 0.1)):
+        blobs = detect_blobs(frames[0], radius)
+        assert len(blobs) == len(pts)
+        d = np.linalg.norm(tt.centres_px[0][:, None] - blobs[None], axis=2).min(axis=1)
+        assert np.all(d < tol), (radius, np.round(d, 3))

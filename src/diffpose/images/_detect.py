@@ -554,6 +554,19 @@ _FIT_MARGIN = 3.0
 _SPLIT_SEP = 1.2
 _SPLIT_FRAC = 0.3
 _SPLIT_BLUR = 0.2
+# two maxima are two beads only with a valley between them: the response on the segment
+# dips below this fraction of the weaker one (a saturated or flat-topped bead larger than
+# `radius_px` has several noise maxima on its plateau and no valley)
+_SPLIT_SADDLE = 0.85
+
+
+def _saddle(resp, r0, c0, r1, c1) -> float:
+    """Lowest response on the segment between two maxima (nearest pixels, ~2 samples/px)."""
+    n = 2 * int(math.ceil(math.hypot(r1 - r0, c1 - c0))) + 1
+    t = np.linspace(0.0, 1.0, n)
+    rr = np.rint(r0 + t * (r1 - r0)).astype(np.int64)
+    cc = np.rint(c0 + t * (c1 - c0)).astype(np.int64)
+    return float(resp[rr, cc].min())
 
 
 def _split_components(num, labels, stats, resp, radii_px, s: int):
@@ -562,7 +575,8 @@ def _split_components(num, labels, stats, resp, radii_px, s: int):
     `resp (rows, cols)` is the LoG response on the mosaic (−inf off the windows),
     `radii_px (k,)` the bead radius of each window (windows are `s + 1` columns apart). A
     component with more than one local maximum of the response, each at least 30 % of the
-    component's highest and at least `max(1.5 r, 3)` px from a stronger one, is divided
+    component's highest, at least `max(1.2 r, 2.5)` px from a stronger one and with a valley
+    between them (the response on the joining segment below 85 % of the weaker), is divided
     between its maxima (each pixel to the nearest); the parts become components of their
     own. Returns `(num, labels, stats)` as `cv2.connectedComponentsWithStats` does.
     """
@@ -591,7 +605,9 @@ def _split_components(num, labels, stats, resp, radii_px, s: int):
         for q in range(a + 1, b):
             if val[q] < _SPLIT_FRAC * val[a]:
                 break
-            if all((pr[q] - pr[j]) ** 2 + (pc[q] - pc[j]) ** 2 >= sep2 for j in kept):
+            if all((pr[q] - pr[j]) ** 2 + (pc[q] - pc[j]) ** 2 >= sep2
+                   and _saddle(finite, pr[j], pc[j], pr[q], pc[q]) < _SPLIT_SADDLE * val[q]
+                   for j in kept):
                 kept.append(q)
         if len(kept) < 2:
             continue
