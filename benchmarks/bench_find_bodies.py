@@ -5,12 +5,14 @@ bodies of 5 beads; every body at a random orientation 700-800 mm from the source
 hidden per body (≥ 4 stay), 20 clutter beads (0.4-0.8 mm) elsewhere, 1000 × 1000 flat-panel
 frames (12 bits, texture background). Counts per body: correct (every reported bead within
 1 px of its true blob, no hidden bead reported), wrong and confident (FOUND but not
-correct), not confident (any other status). Times are per frame, detection included, after
-one warm-up frame per scene kind (compilation excluded). `sigma_px` is the calibrated
+correct), not confident (any other status). Times are per frame, detection included, of a
+second call on the same frame (compilation excluded: a new shape bucket compiles once). `sigma_px` is the calibrated
 centroid noise of these frames (tests' `SIGMA`). "symmetric": the visible beads have a
 distance-preserving relabelling, so no image can identify them (reported AMBIGUOUS).
+"err px": RMS per axis of the correct matches' blob centroids against the true projections
+(what `sigma_px` should be).
 
-    python benchmarks/bench_find_bodies.py [--frames 100] [--seed 0]
+    python benchmarks/bench_find_bodies.py [--frames 100] [--seed 0] [--sigma 0.05]
 """
 
 from __future__ import annotations
@@ -46,15 +48,21 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=100, help="frames per scene kind")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scenes", default="knee,stylus,three",
+                    help="comma-separated scene kinds (knee, stylus, three)")
+    ap.add_argument("--sigma", type=float, default=SIGMA,
+                    help=f"sigma_px passed to find_bodies (default {SIGMA}, the tests'; the "
+                         f"frames' measured centroid error is printed)")
     args = ap.parse_args(argv)
     dp.enable_compilation_cache()
     print(f"{'scene':8s} {'bodies':>6s} {'correct':>8s} {'wrong+conf':>10s} {'unsure':>7s} "
-          f"{'of which symmetric':>18s} {'median s':>9s} {'p90 s':>7s} {'detect s':>9s}")
-    for kind in ("knee", "stylus", "three"):
+          f"{'of which symmetric':>18s} {'median s':>9s} {'p90 s':>7s} {'detect s':>9s} "
+          f"{'err px':>8s}")
+    for kind in args.scenes.split(","):
         img, bodies, _ = make_scene(kind, 10**6 + args.seed)
-        dp.find_bodies(img, bodies, GEOMETRY, sigma_px=SIGMA)  # warm-up: compilation
+        dp.find_bodies(img, bodies, GEOMETRY, sigma_px=args.sigma)  # warm-up: compilation
         correct = wrong = total = inherent = 0
-        times, det = [], []
+        times, det, errs = [], [], []
         failures = []
         for k in range(args.frames):
             seed = args.seed * 100_000 + k
@@ -62,11 +70,17 @@ def main(argv=None):
             t0 = time.perf_counter()
             dp.detect_blobs(img, 0.5 * np.sqrt(1.1 * 2.0) / 0.2)
             det.append(time.perf_counter() - t0)
+            matches = dp.find_bodies(img, bodies, GEOMETRY, sigma_px=args.sigma)
+            # timed on a second call: a new shape bucket (blob count, hypotheses, family
+            # size) compiles on its first call; a tracked trial's bodies keep theirs
             t0 = time.perf_counter()
-            matches = dp.find_bodies(img, bodies, GEOMETRY, sigma_px=SIGMA)
+            dp.find_bodies(img, bodies, GEOMETRY, sigma_px=args.sigma)
             times.append(time.perf_counter() - t0)
             for m in matches:
                 c, w = check(m, truth)
+                if c:
+                    seen = np.all(np.isfinite(m.pixels), axis=1)
+                    errs.append((m.pixels - truth[m.name][1])[seen])
                 correct += c
                 wrong += w
                 total += 1
@@ -74,15 +88,17 @@ def main(argv=None):
                     body = next(b for b in bodies if b.name == m.name)
                     sym = symmetric(body.markers_mm, truth[m.name][2])
                     inherent += sym and not w
-                    failures.append((seed, m.name, m.status.name, "symmetric" if sym else "",
-                                     m.message))
+                    failures.append((not w, seed, m.name, m.status.name,
+                                     "symmetric" if sym else "", m.message))
         t = np.array(times)
+        e = np.concatenate(errs) if errs else np.full((1, 2), np.nan)
         print(f"{kind:8s} {total:6d} {correct / total:8.1%} {wrong / total:10.2%} "
               f"{(total - correct - wrong) / total:7.1%} {inherent / total:18.1%} "
               f"{np.median(t):9.3f} "
-              f"{np.quantile(t, 0.9):7.3f} {np.median(det):9.3f}")
-        for f in failures[:20]:
-            print("   ", *f)
+              f"{np.quantile(t, 0.9):7.3f} {np.median(det):9.3f} {np.sqrt(np.mean(e ** 2)):8.3f}")
+        # wrong-and-confident ones first, then the first of the others
+        for f in sorted(failures, key=lambda f: f[0])[:20]:
+            print("   ", *f[1:])
 
 
 if __name__ == "__main__":

@@ -101,7 +101,13 @@ def rotation_error_deg(a, b):
     return math.degrees(math.acos(np.clip(c, -1, 1)))
 
 
-@pytest.mark.parametrize("kind,seed", [("knee", 0), ("knee", 1), ("stylus", 2), ("three", 3)])
+@pytest.mark.parametrize("kind,seed", [
+    ("knee", 0), ("knee", 1), ("stylus", 2), ("three", 3),
+    # regressions, each lost a body: a femur's true 4-tuple left 150 mm off in depth by 5
+    # Gauss-Newton steps from the scaled-orthographic start (knee 6); a skull whose 4
+    # visible beads form only thin triangles, which the quadruple family skipped (stylus 3);
+    # a stylus ball 1.6x the detection radius split in two by detection (stylus 4)
+    ("knee", 6), ("stylus", 3), ("stylus", 4)])
 def test_identifies_every_body(kind, seed):
     image, bodies, truth = make_scene(kind, seed)
     matches = dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA)
@@ -118,6 +124,17 @@ def test_identifies_every_body(kind, seed):
         assert m.confidence > 0.999 and m.margin > 9 and not m.ambiguous
         assert m.rms_px < 0.5
         assert int(m.fit.status) == dp.Status.OK
+
+
+def test_a_face_on_triangle_has_a_second_quadruple():
+    """Regression: body2's one intact quadruple (bead 2 hidden) had its triangle seen
+    face-on, where the two mirror poses coincide and POSIT followed the wrong one; only a
+    chance fit was left, and it was reported FOUND. Every hidden set now keeps two
+    quadruples (same beads, another triangle)."""
+    image, bodies, truth = make_scene("three", 84)
+    matches = {m.name: m for m in dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA)}
+    assert check(matches["body2"], truth) == (True, False), matches["body2"].message
+    assert not any(check(m, truth)[1] for m in matches.values())
 
 
 def test_unordered_bead_list_and_array_types():
@@ -295,3 +312,48 @@ def test_track_starts_by_itself_on_a_knee_cine():
                          name="ghost")
     with pytest.raises(ValueError, match="ghost"):
         dp.track(frames[:2], list(seq.bodies.values()) + [ghost], seq.geometry, fps=seq.fps)
+
+
+def test_nearest_blob_map_matches_brute_force():
+    """`_owner_map` (the fourth-bead lookup): every pixel's nearest blob, also for blobs
+    outside the image (undistorted centroids can be) and with invalid blobs left out."""
+    from diffpose.images._find import _owner_map
+
+    rng = np.random.default_rng(0)
+    ideal = np.concatenate([rng.uniform(0, 300, (40, 2)), [[-30.0, 50.0], [340.0, 310.0]]])
+    ok = np.ones(len(ideal), bool)
+    ok[3] = False
+    owner, origin = _owner_map(ideal, ok, (300, 320))
+    assert owner.shape[0] % 64 == 0 and owner.shape[1] % 64 == 0
+    assert origin[0] <= -30 - 32 and origin[0] + owner.shape[1] >= 340 + 32
+    q = rng.uniform([-60, -20], [380, 360], (2000, 2))
+    cell = np.rint(q - origin).astype(int)
+    got = owner[cell[:, 1], cell[:, 0]]
+    d = np.linalg.norm(np.rint(q)[:, None] - np.rint(ideal[ok])[None], axis=2)
+    want = np.flatnonzero(ok)[d.argmin(1)]
+    # ties between equidistant blobs may go either way; OpenCV's labelled distance transform
+    # uses a 5x5 chamfer mask, exact where it matters (a tolerance of a few px), ~1 %
+    # off in the nearest label tens of px from any blob
+    tie = np.sort(d, axis=1)[:, 1] - d.min(1) < 1e-9
+    near = d.min(1) < 10.0
+    assert near.sum() > 50
+    assert np.all((got == want) | tie | ~near)
+    assert np.mean((got == want) | tie) > 0.97
+    assert not np.any(got == 3)
+    empty, _ = _owner_map(ideal, np.zeros(len(ideal), bool), (300, 320))
+    assert np.all(empty == -1)
+
+
+def test_two_bead_sizes_are_detected_at_their_own_radii():
+    from diffpose.images._find import _radius_groups
+
+    assert _radius_groups(np.array([3.7, 3.7, 3.9, 5.9, 5.9])) == [3.7, 5.9]
+    assert _radius_groups(np.array([3.0, 3.5])) == [3.25]
+    with pytest.raises(ValueError, match="positive"):
+        _radius_groups(np.array([0.0]))
+    # the stylus scene: 1.59 mm balls and 1 mm beads, every visible bead within 0.05 px
+    image, bodies, truth = make_scene("stylus", 4)
+    for m in dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA):
+        px, vis = truth[m.name][1], truth[m.name][2]
+        d = np.linalg.norm(px[vis][:, None] - m.blobs_px[None], axis=2).min(1)
+        assert np.all(d < 0.05), (m.name, d)

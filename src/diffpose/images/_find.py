@@ -25,16 +25,17 @@ Hypothesise and verify (RANSAC-style, but exhaustive over a small family of bead
    `log(p / (2π σ² λ)) − r² / (2σ²)` (`σ` the calibrated centroid noise, `λ` the blob
    density of the frame, `p / (1 − p)` the odds of a bead being visible), so a bead is an
    inlier when it adds evidence.
-4. **Assignment across bodies.** The body with the strongest hypothesis is decided first;
-   its blobs are taken out of every other body's hypotheses before the next is decided (a
-   blob goes to one body).
+4. **Assignment across bodies.** The body whose best hypothesis has the largest margin over
+   its runner-up is decided first; its blobs are taken out of every other body's hypotheses
+   and their margins recomputed before the next is decided (a blob goes to one body).
 5. **Confidence.** `margin` is the score of the best hypothesis minus that of the best
    *conflicting* one (another blob for some bead, or the "not in the image" null score 0): a
    log-likelihood ratio; `confidence = 1 / (1 + e^{-margin})`. A body whose runner-up is
    within `min_margin` (near-symmetric bead layouts, a mirror pose that fits as well) is
    reported `AMBIGUOUS` with no pixels rather than guessed.
 6. **Refinement.** `solve_pose` on all inliers at the calibrated noise; its χ² test and
-   mirror check must pass too.
+   mirror check must pass too (a failed χ² test drops the worst bead and solves again, up
+   to twice, while 5 beads remain).
 
 Conventions: pixels `(u, v)` = (column, row), the centre of the top-left pixel is `(0, 0)`;
 mm; poses world-from-body.
@@ -48,6 +49,7 @@ import itertools
 import math
 from collections.abc import Mapping, Sequence
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -218,12 +220,20 @@ def _rotations_to_z(d):
 
 # --- bead quadruples -----------------------------------------------------------------------
 
+# triangle shape `2 · area / longest side²` (0.87 equilateral): triangles below _GOOD_SHAPE
+# (their scaled-orthographic pose is ill-conditioned) are used only for hidden sets that no
+# better triangle survives (a skull's four visible beads may all lie near one line), below
+# _MIN_SHAPE (nearly collinear) never
+_GOOD_SHAPE = 0.25
+_MIN_SHAPE = 0.05
+
+
 def _quad_family(markers, max_hidden: int, copies: int = 1):
     """Bead quadruples `(i, j, k, l)`: a well-shaped triangle `(i, j, k)` that fixes the
     scaled-orthographic pose and a fourth bead `l` near it (its predicted image is accurate,
     so its search disc is small). Chosen greedily, best first, so that any `max_hidden`
     hidden beads leave `copies` quadruples intact (or as many as exist); the rest are the
-    fallback."""
+    fallback (tried only when the chosen ones give no hypothesis at all)."""
     n = len(markers)
     dist = np.linalg.norm(markers[:, None] - markers[None], axis=2)
     quads, qual = [], []
@@ -232,7 +242,7 @@ def _quad_family(markers, max_hidden: int, copies: int = 1):
         sides = [dist[t[0], t[1]], dist[t[0], t[2]], dist[t[1], t[2]]]
         area = 0.5 * np.linalg.norm(np.cross(p[1] - p[0], p[2] - p[0]))
         shape = 2 * area / max(sides) ** 2 if max(sides) > 0 else 0.0  # 0.87 equilateral
-        if shape < 0.25:
+        if shape < _MIN_SHAPE:
             continue
         for m in range(n):
             if m in t:
@@ -244,15 +254,15 @@ def _quad_family(markers, max_hidden: int, copies: int = 1):
             quads.append((i, j, k, m))
             # compact quadruples first: their distance bounds admit the fewest blob triples
             span = max(max(sides), float(np.max(dist[m, list(t)])))
-            qual.append(-span / (0.5 + shape))
-    order = [quads[i] for i in np.argsort(qual, kind="stable")[::-1]]
+            # well-shaped triangles first; thin ones only where a hidden set needs them
+            qual.append((shape >= _GOOD_SHAPE, -span / (0.5 + shape)))
+    order = [quads[i] for i in sorted(range(len(quads)), key=lambda q: qual[q], reverse=True)]
     hidden = [set(h) for r in range(max_hidden + 1) for h in itertools.combinations(range(n), r)]
     chosen, rest, sets = [], [], []
     for q in order:
         s = set(q)
-        if s in sets:
-            rest.append(q)
-            continue
+        # two quadruples of the same beads count twice: their triangles differ, and a
+        # triangle seen face-on can fail (its two mirror poses coincide) where another holds
         need = any(sum(1 for c in sets if not (c & h)) < copies and not (s & h) for h in hidden)
         if need:
             chosen.append(q)
@@ -282,7 +292,7 @@ def _body_model(name, body, max_hidden):
     if key not in _FAMILIES:
         if len(_FAMILIES) > 256:
             _FAMILIES.clear()
-        _FAMILIES[key] = _quad_family(m, key[2])
+        _FAMILIES[key] = _quad_family(m, key[2], copies=2)
     chosen, rest = _FAMILIES[key]
     return _BodyModel(name, body, m, np.linalg.norm(m[:, None] - m[None], axis=2), chosen, rest)
 
@@ -346,7 +356,9 @@ def _posit(virt, a, b, c, local, quad, minv, sign, f, hand, iters=3):
     lmat, cvec, scale, r3 = solve(eb, ec)
 
     def predict(pts):
-        sop = jnp.einsum("tij,tkj->tki", lmat, pts[..., :2]) + cvec[:, None, :] * pts[..., 2:3]
+        # written out: XLA's CPU batched matmul of 2 x 2 blocks costs ~10x the arithmetic
+        sop = jnp.sum(lmat[:, None, :, :] * pts[:, :, None, :2], -1) \
+            + cvec[:, None, :] * pts[..., 2:3]
         eps = scale[:, None] * jnp.sum(r3[:, None, :] * pts, -1) / f
         return sop / jnp.maximum(1.0 + eps, 1e-3)[..., None]
 
@@ -355,7 +367,7 @@ def _posit(virt, a, b, c, local, quad, minv, sign, f, hand, iters=3):
 
 def _sop_map(qb, qc, minv):
     """`_sop` from the two image vectors (anchor at the origin)."""
-    lmat = jnp.stack([qb, qc], axis=2) @ minv
+    lmat = qb[:, :, None] * minv[:, None, 0, :] + qc[:, :, None] * minv[:, None, 1, :]
     g00 = jnp.sum(lmat[:, 0] ** 2, -1)
     g01 = jnp.sum(lmat[:, 0] * lmat[:, 1], -1)
     g11 = jnp.sum(lmat[:, 1] ** 2, -1)
@@ -371,29 +383,74 @@ def _sop_map(qb, qc, minv):
     return lmat, jnp.sqrt(jnp.maximum(hi - lo, 0.0))[:, None] * v, jnp.sqrt(jnp.maximum(hi, 0.0))
 
 
+def _owner_map(ideal, ok, shape, step=64):
+    """Nearest-blob map of the ideal image: `(owner (H,W) int32, origin (2,))`, `owner[v, u]`
+    the index of the blob nearest to pixel `(u, v) + origin` (−1 without blobs). It covers
+    the image and every blob with a margin of `step` px, its bounds rounded to multiples of
+    `step` (few shapes, few compilations). OpenCV's labelled distance transform uses a 5×5
+    chamfer mask: exact near the blobs (the few px of the fourth-bead tolerance), the label
+    ~1 % wrong tens of px away, where the exact distance test rejects it anyway."""
+    rows, cols = shape
+    good = np.flatnonzero(ok)
+    pts = np.rint(ideal[good]).astype(np.int64).reshape(-1, 2)
+    lo = np.minimum(pts.min(axis=0, initial=0), 0) - step
+    hi = np.maximum(pts.max(axis=0, initial=0) + 1, (cols, rows)) + step
+    lo = (lo // step) * step
+    size = -(-(hi - lo) // step) * step
+    if not good.size:
+        return np.full((int(size[1]), int(size[0])), -1, np.int32), lo.astype(np.float64)
+    site = np.ones((int(size[1]), int(size[0])), np.uint8)
+    uu, vv = pts[:, 0] - lo[0], pts[:, 1] - lo[1]
+    site[vv, uu] = 0
+    _, lab = cv2.distanceTransformWithLabels(site, cv2.DIST_L2, cv2.DIST_MASK_PRECISE,
+                                             labelType=cv2.DIST_LABEL_PIXEL)
+    lut = np.full(int(lab.max()) + 1, -1, np.int32)
+    lut[lab[vv, uu]] = good
+    return lut[lab], lo.astype(np.float64)
+
+
 @jax.jit
 def _fourth_bead(virt, virt_ok, a, b, c, qid, local_t, minv_t, quad_t, reach_t, s_lo, s_hi,
-                 tol_px, f, hand):
+                 tol_px, f, hand, rot, ideal, pp, f2, owner, origin):
     """For each blob triple (padded batch `T`): is its scale in range, and for which mirror
     does the quadruple's fourth bead land on a blob (and on which)? `(in_range (T,),
-    hit (T,2), blob (T,2))`."""
+    hit (T,2), blob (T,2))`.
+
+    The fourth bead's prediction is taken back from anchor `a`'s virtual image to the ideal
+    image (`rot (M,3,3)` the anchors' rotations, `pp`, `f2` the pinhole), where the nearest
+    blob is looked up in the frame's nearest-blob map (`_owner_map`: `owner`, `origin`) and
+    its distance to `ideal (M,2)` tested: O(T) instead of a `(T,M)` distance table (the
+    kernel's largest cost). The image distances differ from the virtual ones by < 2 % (the
+    field's steepest ray). In float32: a screening test at tolerances of ~0.5 px, where
+    float32's 1e-4 px rounding is immaterial (the survivors are re-posed in float64)."""
+    f32 = jnp.float32
+    virt, local_t, minv_t, reach_t, rot, ideal, pp, f2, origin = (
+        x.astype(f32) for x in (virt, local_t, minv_t, reach_t, rot, ideal, pp, f2, origin))
+    f, hand, tol_px, s_lo, s_hi = (jnp.asarray(x, f32) for x in (f, hand, tol_px, s_lo, s_hi))
     local, minv, quad = local_t[qid], minv_t[qid], quad_t[qid]
     rows = jnp.arange(a.shape[0])
     l4 = local[rows, quad[:, 3]][:, None, :]  # (T,1,3)
-    mcol = jnp.arange(virt.shape[0])
-    usable = virt_ok[None] & (mcol[None] != a[:, None]) & (mcol[None] != b[:, None]) \
-        & (mcol[None] != c[:, None])
-    va = virt[a]  # (T,M,2)
+    qa = rot[a]  # (T,3,3): detector frame -> anchor's virtual camera
+    hgt, wid = owner.shape
     hits, blobs, scales = [], [], []
     for sg in (1.0, -1.0):
         predict, scale = _posit(virt, a, b, c, local, quad, minv, jnp.full(a.shape, sg), f,
                                 hand)
-        p4 = predict(l4)[:, 0]  # (T,2)
-        d2 = jnp.where(usable, jnp.sum((va - p4[:, None]) ** 2, -1), jnp.inf)
+        p4 = predict(l4)[:, 0]  # (T,2), virtual image of anchor a
+        ray = qa[:, 0, :] * p4[:, :1] + qa[:, 1, :] * p4[:, 1:] + qa[:, 2, :] * f  # Q_aᵀ (x, y, f)
+        safe = jnp.where(ray[:, 2:] > 0, ray[:, 2:], 1.0)
+        px = jnp.where(ray[:, 2:] > 0, pp + f2 * ray[:, :2] / safe, -1e6)
+        cell = jnp.round(px - origin).astype(jnp.int32)
+        inside = (cell[:, 0] >= 0) & (cell[:, 0] < wid) & (cell[:, 1] >= 0) & (cell[:, 1] < hgt)
+        cand = jnp.where(inside, owner[jnp.clip(cell[:, 1], 0, hgt - 1),
+                                       jnp.clip(cell[:, 0], 0, wid - 1)], -1)
+        near = jnp.maximum(cand, 0)
+        usable = (cand >= 0) & virt_ok[near] & (cand != a) & (cand != b) & (cand != c)
+        d2 = jnp.where(usable, jnp.sum((ideal[near] - px) ** 2, -1), jnp.inf)
         # residual perspective error after POSIT and noise amplified by the lever arm
         tol = tol_px * (1.0 + reach_t[qid] / 40.0) + 2e-3 * scale * reach_t[qid]
-        hits.append(jnp.min(d2, -1) <= tol ** 2)
-        blobs.append(jnp.argmin(d2, -1))
+        hits.append(d2 <= tol ** 2)
+        blobs.append(near)
         scales.append(scale)
     scale = jnp.maximum(scales[0], scales[1])
     in_range = (scale >= s_lo) & (scale <= s_hi)
@@ -427,7 +484,7 @@ def _pad(x, size, value=0):
 
 
 def _body_hypotheses(model: _BodyModel, quads, virt, virt_ok, dist_px, s_lo, s_hi, slack,
-                     tol_px, f, hand=1.0):
+                     tol_px, f, hand, image):
     """Correspondences `(h, n)` (blob per bead, −1 = none, ≥ 4 beads each) from a family of
     bead quadruples, and how many blob triples had a scale in the magnification range."""
     n = len(model.markers)
@@ -449,7 +506,7 @@ def _body_hypotheses(model: _BodyModel, quads, virt, virt_ok, dist_px, s_lo, s_h
     for s in range(0, len(a), _CHUNK_T):
         args = [jnp.asarray(_pad(x[s:s + _CHUNK_T], _CHUNK_T)) for x in (a, b, c, qid)]
         r, h, d = _fourth_bead(virt, virt_ok, *args, *tables, jnp.asarray(reach_t),
-                               s_lo / slack, s_hi * slack, tol_px, f, hand)
+                               s_lo / slack, s_hi * slack, tol_px, f, hand, *image)
         in_range.append(np.asarray(r))
         hit.append(np.asarray(h))
         fourth.append(np.asarray(d))
@@ -513,6 +570,40 @@ def _poses(body, blobs, assign, geometry, gn_steps):
     return np.asarray(pose.quaternion_wxyz), np.asarray(pose.translation_mm)
 
 
+def _radius_groups(radii, ratio=1.3):
+    """Detection radii for beads of these projected radii: one per group of sizes within
+    `ratio` of the group's smallest (the median of each group), smallest first."""
+    r = np.sort(np.asarray(radii, np.float64)[np.isfinite(radii) & (radii > 0)])
+    if not r.size:
+        raise ValueError("find_bodies: the bodies' bead radii must be positive.")
+    groups, start = [], 0
+    for q in range(1, r.size + 1):
+        if q == r.size or r[q] > ratio * r[start]:
+            groups.append(float(np.median(r[start:q])))
+            start = q
+    return groups
+
+
+def _detect_at_radii(img, radii, **kw):
+    """`detect_blobs` at each radius, merged. Bodies with beads of different sizes (a stylus'
+    1.6 mm balls and 1 mm tantalum beads) are each detected at their own scale: a bead much
+    larger than `radius_px` has its centroid biased by the refinement's background ring
+    lying on the bead. A blob of a smaller scale within the larger radius of a larger-scale
+    blob is the same bead and dropped, unless two or more of them fall there (two small beads
+    that the larger scale merged: then the merged blob is dropped instead)."""
+    kept = detect_blobs(img, radii[-1], **kw)
+    for r in reversed(radii[:-1]):
+        small = detect_blobs(img, r, **kw)
+        if not len(kept) or not len(small):
+            kept = kept if len(kept) else small
+            continue
+        near = np.linalg.norm(small[:, None] - kept[None], axis=2) < radii[-1]
+        merged = np.count_nonzero(near, axis=0) >= 2
+        keep_small = ~np.any(near[:, ~merged], axis=1)
+        kept = np.concatenate([kept[~merged], small[keep_small]])
+    return kept
+
+
 def _conflicts(best, others):
     """Rows of `others` (H,n) whose labelling contradicts `best` (n,)."""
     both = (best[None] >= 0) & (others >= 0)
@@ -550,7 +641,8 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
             matching and poses on undistorted centroids.
         detection: `DetectionParams` for `detect_blobs` (polarity, LoG kernel, criteria).
         radius_px: projected bead radius for detection, pixels; default from the beads' mm
-            radius at the geometric mean of the magnification range.
+            radii at the geometric mean of the magnification range (one detection pass per
+            group of bead sizes within 30 %, merged).
         magnification: `(low, high)` range of the body's geometric magnification
             `SID / source-to-body distance` (≥ 1 between source and detector); it bounds the
             image scale `s = M / pixel_spacing` (px per mm) of every hypothesis.
@@ -606,16 +698,16 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
                          f"{max_hypotheses!r}.")
     cam = _Cam(geometry)
     if radius_px is None:
-        r_mm = float(np.median(np.concatenate([np.atleast_1d(np.asarray(b.radius_mm))
-                                               for _, b in items])))
-        radius = r_mm * math.sqrt(m_lo * m_hi) / float(np.mean(cam.spacing))
+        r_mm = np.concatenate([np.atleast_1d(np.asarray(b.radius_mm, np.float64))
+                               for _, b in items])
+        radii = _radius_groups(r_mm * math.sqrt(m_lo * m_hi) / float(np.mean(cam.spacing)))
     else:
-        radius = _positive(radius_px, "radius_px")
+        radii = [_positive(radius_px, "radius_px")]
 
     # 1. blobs
     if blobs_px is None:
-        blobs = detect_blobs(img, radius, params=detection, min_contrast=min_contrast,
-                             max_blobs=max_blobs, mask=mask)
+        blobs = _detect_at_radii(img, radii, params=detection, min_contrast=min_contrast,
+                                 max_blobs=max_blobs, mask=mask)
     else:
         blobs = np.array(blobs_px, dtype=np.float64)
         if blobs.ndim != 2 or blobs.shape[1] != 2:
@@ -635,7 +727,8 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
     if num == 0:
         return [empty(nm, b, MatchStatus.NO_BLOBS, f"{nm}: no blobs detected in the image "
                       f"(check polarity {(detection or DetectionParams()).polarity!r}, "
-                      f"radius_px {radius:.3g} and min_contrast)") for nm, b in items]
+                      f"radius_px {', '.join(f'{r:.3g}' for r in radii)} and "
+                      f"min_contrast)") for nm, b in items]
 
     # 2. hypotheses per body
     s_lo, s_hi = m_lo / float(np.max(cam.spacing)), m_hi / float(np.min(cam.spacing))
@@ -660,6 +753,11 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
     blobs_pad[:num] = np.where(ok_blob[:, None], ideal, 1e9)
     blob_ok = np.zeros(mpad, bool)
     blob_ok[:num] = ok_blob
+    rot_pad = np.broadcast_to(np.eye(3), (mpad, 3, 3)).copy()
+    rot_pad[:num] = rot
+    owner, origin = _owner_map(ideal, ok_blob, img.shape)
+    image = (jnp.asarray(rot_pad), jnp.asarray(blobs_pad), jnp.asarray(cam.pp),
+             jnp.asarray(cam.f * np.ones(2)), jnp.asarray(owner), jnp.asarray(origin))
 
     cands = []  # per body: dict with hypotheses
     for name, body in items:
@@ -678,7 +776,7 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
             if batch:
                 a, cnt, r = _body_hypotheses(model, batch, virt_j, virt_ok, dist_px, s_lo,
                                              s_hi, slack, 2.0 * gate, cam.fm,
-                                             cam.hand)
+                                             cam.hand, image)
                 rows.append(a)
                 ranks.append(cnt)
                 in_range += r
@@ -706,9 +804,11 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
             assign = assign[keep[:max_hypotheses]]
         mk = jnp.asarray(model.markers)
         # round 1: perspective poses of every 4-tuple, every bead matched with a loose gate
-        # (a 4-point pose extrapolates roughly to the far beads)
+        # (a 4-point pose extrapolates roughly to the far beads). 20 Gauss-Newton steps: from
+        # the scaled-orthographic start of 4 beads of a larger body, 5 steps can leave the
+        # true 4-tuple 150 mm off in depth (then only a chance fit survives)
         pad = _pad(assign, max_hypotheses if len(assign) > 64 else 64, -1)
-        q, t = _poses(body, blobs_pad, pad, geometry, 5)
+        q, t = _poses(body, blobs_pad, pad, geometry, 20)
         a1, _, s1 = _verify(mk, q, t, blobs_pad, blob_ok, geometry, max(3.0 * gate, 3.0),
                             sigma, gain)
         a1, s1 = np.asarray(a1)[:len(assign)], np.asarray(s1)[:len(assign)]
@@ -760,27 +860,31 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
         s = np.where(np.count_nonzero(a >= 0, axis=1) >= 4, s, -np.inf)
         return a, s
 
+    def decide(k):
+        """Best labelling of body k under the current claims, and its margin."""
+        a, s = rescore(cands[k])
+        if not s.size or not np.isfinite(np.max(s)):
+            return None, -np.inf
+        best = a[int(np.argmax(s))]
+        conflict = _conflicts(best, a) & np.isfinite(s)
+        runner = float(np.max(s[conflict])) if np.any(conflict) else 0.0
+        return best, float(np.max(s)) - max(runner, 0.0)
+
     while pending:
-        best_k, best_s = None, -np.inf
-        for k in pending:
-            _, s = rescore(cands[k])
-            if s.size and np.max(s) > best_s:
-                best_k, best_s = k, float(np.max(s))
-        if best_k is None:
+        # the most clearly identified body first: its blobs then drop out of the others'
+        # runner-ups (a chance fit that borrows another body's beads is no rival once that
+        # body has claimed them)
+        decided = {k: decide(k) for k in pending}
+        best_k = max(pending, key=lambda k: decided[k][1])
+        best, margin = decided[best_k]
+        if best is None:
             for k in pending:
                 name, body = items[k]
                 results[k] = empty(name, body, MatchStatus.NOT_FOUND,
                                    f"{name}: its candidate blobs all belong to other bodies")
             break
         pending.remove(best_k)
-        c = cands[best_k]
         name, body = items[best_k]
-        a, s = rescore(c)
-        i = int(np.argmax(s))
-        best = a[i]
-        conflict = _conflicts(best, a) & np.isfinite(s)
-        runner = float(np.max(s[conflict])) if np.any(conflict) else 0.0
-        margin = best_s - max(runner, 0.0)
         results[best_k] = _finish(name, body, best, margin, blobs, ideal, geometry, sigma,
                                   gate, min_margin)
         if results[best_k].found:
@@ -790,9 +894,17 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
 
 def _finish(name, body, assign, margin, blobs, ideal, geometry, sigma, gate, min_margin):
     n = len(assign)
-    seen = assign >= 0
-    px_ideal = np.where(seen[:, None], ideal[np.maximum(assign, 0)], np.nan)
-    fit = solve_pose(body, px_ideal, geometry, sigma_px=sigma)
+    assign = np.array(assign)
+    for _ in range(3):
+        seen = assign >= 0
+        px_ideal = np.where(seen[:, None], ideal[np.maximum(assign, 0)], np.nan)
+        fit = solve_pose(body, px_ideal, geometry, sigma_px=sigma)
+        # one bead off (two beads' shadows touching bias both centroids by tenths of a px):
+        # drop the worst and solve again, up to twice, while 5 beads remain for the χ² test
+        if int(fit.status) != Status.HIGH_RESIDUAL or np.count_nonzero(seen) <= 5:
+            break
+        res = np.linalg.norm(np.asarray(fit.residuals_px), axis=-1)
+        assign[int(np.nanargmax(np.where(seen, res, np.nan)))] = -1
     status_core = int(fit.status)
     rms = float(fit.rms_px)
     conf = float(1.0 / (1.0 + math.exp(-min(margin, 700.0))))
