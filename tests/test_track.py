@@ -181,3 +181,41 @@ def test_image_intensifier_cine_with_distortion_model():
         rms = np.sqrt(np.mean(errs["corrected"][n] ** 2, axis=0))
         assert np.all(rms[:2] < 0.1) and rms[2] < 1.5, rms
         assert np.sqrt(np.mean(errs["raw"][n][:, 2] ** 2)) > 5.0
+
+
+def test_recovers_a_body_that_comes_back_turned(knee):
+    """The tibia is hidden for 5 frames and comes back turned by 90° about the beam axis
+    (beyond the re-matching starts, ±30° about the beam from the last pose): it is found
+    again by identification without a pose prior (`find_bodies`), not left lost."""
+    seq, _, _, clicks = knee
+    femur, tibia = seq.bodies["femur"], seq.bodies["tibia"]
+    qf, tf = seq.femur_pose.quaternion_wxyz, seq.femur_pose.translation_mm
+    qt = np.asarray(seq.tibia_pose.quaternion_wxyz).copy()
+    tt = np.asarray(seq.tibia_pose.translation_mm).copy()
+    axis = np.asarray(seq.geometry.detector_frame())[2]
+    turn = dp.Pose.from_rotvec(axis * np.pi / 2, np.zeros(3))
+    rt = np.asarray(turn.rotation_matrix())
+    c_body = np.asarray(tibia.markers_mm).mean(0)
+    for f in range(11, len(qt)):
+        pose = dp.Pose(qt[f], tt[f])
+        c = np.asarray(pose.apply(c_body))
+        r = rt @ np.asarray(pose.rotation_matrix())
+        new = dp.Pose.from_matrix(np.concatenate([r, (c - r @ c_body)[:, None]], axis=1))
+        qt[f], tt[f] = np.asarray(new.quaternion_wxyz), np.asarray(new.translation_mm)
+    poses_t = dp.Pose(qt, tt)
+    scene = [(femur, dp.Pose(qf, tf)), (tibia, poses_t)]
+    frames, truth = render_frames(seq.geometry, scene, ImagingParams(), seed=7,
+                                  times_s=seq.times_s)
+    # frames 6-10 without the tibia's beads (rendered without the body)
+    alone, _ = render_frames(seq.geometry, scene[:1], ImagingParams(), seed=7,
+                             times_s=seq.times_s)
+    frames[6:11] = alone[6:11]
+    tr = track(frames, seq.bodies, seq.geometry, clicks, fps=seq.fps)
+    st = tr.status["tibia"]
+    assert np.all(st[6:11] == TrackStatus.TOO_FEW_MARKERS)
+    assert np.all(st[11:] <= TrackStatus.REDETECTED), tr.summary()
+    assert st[11] == TrackStatus.REDETECTED
+    err = np.asarray(tr.poses["tibia"].translation_mm) - tt
+    ok = st <= TrackStatus.REDETECTED
+    assert np.all(np.abs((err @ np.asarray(seq.geometry.detector_frame()).T)[ok, :2]) < 0.2)
+    assert np.all(tr.status["femur"] <= TrackStatus.REDETECTED)

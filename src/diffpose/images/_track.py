@@ -5,9 +5,11 @@ project it to centre the search windows, identify and measure the beads (`detect
 register the body warm-started from its last pose, and apply the three failure tests of
 §2.2.2 (≥ 4 beads, registration error, plausible motion). Where the thesis re-initialises by
 hand, this loop recovers by itself: it drops the worst bead when one bead spoils the fit,
-widens the search windows, and finally detects every bead-like blob in the frame and
-re-matches them to the body model (ICP-style: project, assign, re-solve). Frames that still
-fail are reported with their reason and the loop goes on.
+widens the search windows, then detects every bead-like blob in the frame and re-matches
+them to the body model (ICP-style: project, assign, re-solve, from the last pose turned by
+up to ±30° about the beam), and finally identifies the body among those blobs with no pose
+prior (`find_bodies`, the code that starts a track without clicks). Frames that still fail
+are reported with their reason and the loop goes on.
 
 After the loop, every body's accepted centroids are solved together by `solve_sequence`
 (warm-started from the loop's poses), which gives the reported poses, covariances and the
@@ -28,7 +30,7 @@ import numpy as np
 from ..estimate import Status, initial_pose, solve_sequence
 from ..geometry import Pose, RigidBody, XrayGeometry
 from ._detect import DetectionParams, Detections, detect_blobs, detect_markers
-from ._find import initial_pixels
+from ._find import find_bodies, initial_pixels
 from ._step import FrameSolver
 
 __all__ = ["TrackStatus", "TrackingParams", "Track", "track", "InitialPositionWarning"]
@@ -65,7 +67,7 @@ _MESSAGES = {
     TrackStatus.TRACKED: "tracked",
     TrackStatus.WIDENED: "tracked after widening the search windows",
     TrackStatus.REDETECTED: "tracked after full-frame detection and re-matching to the body "
-    "model",
+    "model (from the last pose, or identified with no pose prior)",
     TrackStatus.TOO_FEW_MARKERS: "lost: fewer than 4 beads identified (occluded, out of the "
     "field of view or not detectable)",
     TrackStatus.HIGH_RESIDUAL: "lost: the registration error stayed above max_rms_px",
@@ -89,7 +91,8 @@ class TrackingParams:
             mostly out of plane).
         max_step_mm: motion bound per frame when no frame times are known (None: test off).
         widen_factor: search-window scale of the first recovery stage.
-        full_frame_recovery: run the second recovery stage (full-frame detection + re-match).
+        full_frame_recovery: run the full-frame recovery stages (every blob of the frame
+            re-matched from the last pose, then identified with no pose prior).
         drop_outliers: up to this many worst beads may be dropped when the fit is poor: in
             the loop when the RMS error exceeds `max_rms_px`, and in the final solve when a
             frame fails its χ² test (status HIGH_RESIDUAL), while at least 5 beads remain.
@@ -621,6 +624,37 @@ class _Tracker:
         status, r2, used_px = self.evaluate(st, f, det.centroids_px, r2)
         return status, r2, used_px, det
 
+    def identify(self, img, st, f, blobs):
+        """Recovery without a pose prior: `find_bodies` on the frame's free blobs (which blob
+        is which bead, any orientation), at the noise level of this body's tracked frames and
+        within ±30 % of its last magnification; then the beads are measured in normal windows
+        around the identified blobs and the failure tests applied, as after `rematch`. For a
+        body that came back turned further than `rematch`'s starts (±30° about the beam)."""
+        if len(blobs) < 4 or st.last is None:
+            return None
+        # the noise level: twice the per-axis error of the tracked frames (their RMS over
+        # 2n coordinates and 6 fitted DOF), at least 0.05 px; a tighter gate loses beads whose
+        # centroids touching shadows bias by tenths of a pixel
+        rms = st.rms[np.isfinite(st.rms) & (st.status <= TrackStatus.REDETECTED)]
+        dof = 2.0 * st.n
+        sigma = max(2.0 * float(np.median(rms)) * math.sqrt(dof / max(dof - 6.0, 1.0)), 0.05) \
+            if rms.size else 0.3
+        depth = float(np.median(self.solver.project(st.last[4])[1]))
+        mag = self.geometry.sid_mm / depth if math.isfinite(depth) and depth > 0 else 1.5
+        match = find_bodies(img, {st.name: st.body}, self.geometry, distortion=self.distortion,
+                            blobs_px=blobs, sigma_px=sigma,
+                            magnification=(max(mag / 1.3, 1e-3), mag * 1.3))[0]
+        if not match.found:
+            return None
+        q = np.asarray(match.pose.quaternion_wxyz, np.float64)
+        t = np.asarray(match.pose.translation_mm, np.float64)
+        pred, depth = self.to_image(st.markers @ _matrix_from_quat(q).T + t)
+        det = self.detect(img, st, pred, self.radius_px(st, depth))
+        r = self.register([st], {st.name: q}, {st.name: t},
+                          {st.name: det.centroids_px})[st.name]
+        status, r, used_px = self.evaluate(st, f, det.centroids_px, r)
+        return status, r, used_px, det
+
     # -- the loop -------------------------------------------------------------------------
     def accept(self, st, f, r, px, det, status):
         st.status[f] = status
@@ -783,6 +817,14 @@ class _Tracker:
                     st.detected[f] = det3.centroids_px
                     if status3 is None:
                         self.accept(st, f, r3, px3, det3, TrackStatus.REDETECTED)
+                        continue
+                # recovery 3: identification without a pose prior (find_bodies)
+                cand = self.identify(img, st, f, free)
+                if cand is not None:
+                    status4, r4, px4, det4 = cand
+                    st.detected[f] = det4.centroids_px
+                    if status4 is None:
+                        self.accept(st, f, r4, px4, det4, TrackStatus.REDETECTED)
                         continue
             st.status[f] = status
             st.rms[f] = res[st.name]["rms"] if math.isfinite(res[st.name]["rms"]) else np.nan
