@@ -246,22 +246,23 @@ def test_distortion_model_is_applied():
 
 
 @pytest.mark.slow
-def test_monte_carlo_identification_rate():
-    """Seed-fixed: 20 knee frames (40 bodies): none wrong and confident, ≥ 90% correct.
-
-    A regression guard at the level measured (benchmarks/bench_find_bodies.py: 97.5% of 40
-    knee bodies, none wrong), not a proof of the issue's 99% target, which is not met for
-    bodies with only 4 visible beads (see docs/find_bodies.md)."""
+@pytest.mark.parametrize("kind,least", [("knee", 0.97), ("stylus", 0.6), ("three", 0.75)])
+def test_monte_carlo_identification_rate(kind, least):
+    """Seed-fixed: 20 frames of each scene: none wrong and confident, and at least the rate
+    measured (benchmarks/bench_find_bodies.py, 100 frames at sigma_px 0.05: knee 100%,
+    stylus + skull 74.5% with 10% inherently symmetric, 3 x 5 beads 87%) less ~2 standard
+    errors. A regression guard, not a proof of the issue's 99% target, which bodies left with
+    4 visible beads miss at this sigma_px (see docs/find_bodies.md)."""
     correct = wrong = total = 0
     for seed in range(20):
-        image, bodies, truth = make_scene("knee", 1000 + seed)
+        image, bodies, truth = make_scene(kind, 1000 + seed)
         for m in dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA):
             c, w = check(m, truth)
             correct += c
             wrong += w
             total += 1
     assert wrong == 0
-    assert correct >= 0.9 * total, f"{correct}/{total}"
+    assert correct >= least * total, f"{correct}/{total}"
 
 
 @pytest.mark.skipif(not DATA.exists(), reason="../shared/data/xromm_pig_trial01 is absent")

@@ -556,8 +556,10 @@ _SPLIT_FRAC = 0.3
 _SPLIT_BLUR = 0.2
 # two maxima are two beads only with a valley between them: the response on the segment
 # dips below this fraction of the weaker one (a saturated or flat-topped bead larger than
-# `radius_px` has several noise maxima on its plateau and no valley)
-_SPLIT_SADDLE = 0.85
+# `radius_px` has several noise maxima on its plateau and no valley; its blurred noise is
+# ~1 % of the level). Overlapping shadows 1.3-2.6 radii apart have shallow valleys:
+# simulate_edge_cases' pairs are found 98.9 / 97.8 / 93.3 % at 0.98 / 0.95 / 0.85
+_SPLIT_SADDLE = 0.95
 
 
 def _saddle(resp, r0, c0, r1, c1) -> float:
@@ -576,7 +578,7 @@ def _split_components(num, labels, stats, resp, radii_px, s: int):
     `radii_px (k,)` the bead radius of each window (windows are `s + 1` columns apart). A
     component with more than one local maximum of the response, each at least 30 % of the
     component's highest, at least `max(1.2 r, 2.5)` px from a stronger one and with a valley
-    between them (the response on the joining segment below 85 % of the weaker), is divided
+    between them (the response on the joining segment below 95 % of the weaker), is divided
     between its maxima (each pixel to the nearest); the parts become components of their
     own. Returns `(num, labels, stats)` as `cv2.connectedComponentsWithStats` does.
     """
