@@ -601,7 +601,7 @@ def _detect_at_radii(img, radii, **kw):
         merged = np.count_nonzero(near, axis=0) >= 2
         keep_small = ~np.any(near[:, ~merged], axis=1)
         kept = np.concatenate([kept[~merged], small[keep_small]])
-    return kept
+    return kept[:kw["max_blobs"]] if "max_blobs" in kw else kept
 
 
 def _conflicts(best, others):
