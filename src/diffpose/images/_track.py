@@ -616,13 +616,18 @@ class _Tracker:
             q, t = r["quat"], r["trans"]
             pred, _ = self.to_image(r["world"])
             px = self._assign(pred, blobs, max(3.0 * p.max_rms_px + 2.0, 3.0))
-        # measure the beads properly around the re-matched positions
-        pred, depth = self.to_image(r["world"])
+        return self.remeasure(img, st, f, q, t, r["world"])
+
+    def remeasure(self, img, st, f, q, t, world):
+        """After a full-frame match: the beads measured in normal windows around the matched
+        pose's projections `world (n,3)`, registered from `(q, t)` and put through the
+        failure tests. `(status or None, registration, used pixels, detections)`."""
+        pred, depth = self.to_image(world)
         det = self.detect(img, st, pred, self.radius_px(st, depth))
-        r2 = self.register([st], {st.name: q}, {st.name: t},
-                           {st.name: det.centroids_px})[st.name]
-        status, r2, used_px = self.evaluate(st, f, det.centroids_px, r2)
-        return status, r2, used_px, det
+        r = self.register([st], {st.name: q}, {st.name: t},
+                          {st.name: det.centroids_px})[st.name]
+        status, r, used_px = self.evaluate(st, f, det.centroids_px, r)
+        return status, r, used_px, det
 
     def identify(self, img, st, f, blobs):
         """Recovery without a pose prior: `find_bodies` on the frame's free blobs (which blob
@@ -648,12 +653,7 @@ class _Tracker:
             return None
         q = np.asarray(match.pose.quaternion_wxyz, np.float64)
         t = np.asarray(match.pose.translation_mm, np.float64)
-        pred, depth = self.to_image(st.markers @ _matrix_from_quat(q).T + t)
-        det = self.detect(img, st, pred, self.radius_px(st, depth))
-        r = self.register([st], {st.name: q}, {st.name: t},
-                          {st.name: det.centroids_px})[st.name]
-        status, r, used_px = self.evaluate(st, f, det.centroids_px, r)
-        return status, r, used_px, det
+        return self.remeasure(img, st, f, q, t, st.markers @ _matrix_from_quat(q).T + t)
 
     # -- the loop -------------------------------------------------------------------------
     def accept(self, st, f, r, px, det, status):
@@ -811,21 +811,21 @@ class _Tracker:
                         if len(c) and len(free):
                             d = np.linalg.norm(free[:, None] - c[None], axis=2).min(axis=1)
                             free = free[d > 2.0]
-                cand = self.rematch(img, st, f, free, self.starts(st, f))
-                if cand is not None:
-                    status3, r3, px3, det3 = cand
-                    st.detected[f] = det3.centroids_px
-                    if status3 is None:
-                        self.accept(st, f, r3, px3, det3, TrackStatus.REDETECTED)
-                        continue
-                # recovery 3: identification without a pose prior (find_bodies)
-                cand = self.identify(img, st, f, free)
-                if cand is not None:
-                    status4, r4, px4, det4 = cand
-                    st.detected[f] = det4.centroids_px
-                    if status4 is None:
-                        self.accept(st, f, r4, px4, det4, TrackStatus.REDETECTED)
-                        continue
+                # re-matching from the last pose, then (recovery 3) identification without a
+                # pose prior (find_bodies)
+                found = False
+                for attempt in (lambda: self.rematch(img, st, f, free, self.starts(st, f)),
+                                lambda: self.identify(img, st, f, free)):
+                    cand = attempt()
+                    if cand is not None:
+                        status3, r3, px3, det3 = cand
+                        st.detected[f] = det3.centroids_px
+                        if status3 is None:
+                            self.accept(st, f, r3, px3, det3, TrackStatus.REDETECTED)
+                            found = True
+                            break
+                if found:
+                    continue
             st.status[f] = status
             st.rms[f] = res[st.name]["rms"] if math.isfinite(res[st.name]["rms"]) else np.nan
 
