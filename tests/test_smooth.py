@@ -208,3 +208,45 @@ def test_static_body_converges(knee):
     err0 = np.asarray(dp.Pose(np.tile(truth.quaternion_wxyz, (56, 1)),
                               np.tile(truth.translation_mm, (56, 1))).local(f0.pose))
     assert np.sqrt(np.mean(err[:, 5] ** 2)) < 0.5 * np.sqrt(np.mean(err0[:, 5] ** 2))
+
+
+@pytest.mark.parametrize("length_frames, lam", [(3.0, 1e-1), (20.0, 1e-3), (200.0, 1e-5)])
+def test_correlated_noise_gain_matches_the_dense_smoother(length_frames, lam):
+    """The widening for time-correlated centroid noise: the table's gain at the frame's
+    averaging length `L = S/P` equals the exact variance of the middle frame of a dense 1-D
+    smoother (`M C M` with `M = (I + DᵀD/λ)⁻¹`, `C = (1-φ) I + φ a^|i-j|`) over its posterior
+    variance `P = M_tt`."""
+    from diffpose.estimate._smooth import _correlated_gain_table
+
+    num, phi = 1200, 0.3
+    a = np.exp(-1.0 / length_frames)
+    d = np.diff(np.eye(num), 2, axis=0)
+    m = np.linalg.inv(np.eye(num) + d.T @ d / lam)
+    i = np.arange(num)
+    c = (1 - phi) * np.eye(num) + phi * a ** np.abs(i[:, None] - i[None])
+    mid = num // 2
+    p = m[mid, mid]
+    exact = (p + (m @ c @ m)[mid, mid] - (m @ m)[mid, mid]) / p
+    log_len, gain = _correlated_gain_table(phi, a)
+    assert np.all(np.diff(log_len) >= 0)
+    assert np.interp(np.log(1 / p), log_len, gain) == pytest.approx(exact, rel=2e-3)
+    # white noise is not widened; fully correlated noise is widened by ~ φ L
+    _, white = _correlated_gain_table(0.0, a)
+    np.testing.assert_allclose(white, 1.0)
+
+
+def test_noise_autocorrelation_matches_the_direct_sums():
+    from diffpose.estimate._smooth import _noise_autocorrelation
+
+    rng = np.random.default_rng(4)
+    r = rng.normal(size=(300, 5, 2))
+    r[:, :, 0] += np.cumsum(rng.normal(size=(300, 5)), 0) * 0.1
+    r[rng.random((300, 5)) < 0.2] = np.nan
+    ok = rng.random(300) < 0.9
+    kappa, pairs = _noise_autocorrelation(r, ok, 7)
+    x = np.where(ok[:, None, None], r, np.nan).reshape(300, -1)
+    c0 = np.nanmean(x**2)
+    for k in range(1, 8):
+        prod = x[:-k] * x[k:]
+        assert pairs[k - 1] == np.isfinite(prod).sum()
+        assert kappa[k - 1] == pytest.approx(np.nanmean(prod) / c0, rel=1e-10, abs=1e-14)

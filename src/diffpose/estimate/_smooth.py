@@ -359,19 +359,23 @@ def _with_unresolved_motion(pose, covariance, per_frame, per_cov, big, usable):
 def _noise_autocorrelation(residuals_px, ok, max_lag):
     """Pooled autocorrelation `κ(k)`, k = 1…max_lag, of the per-frame solve's marker
     residuals over frames `ok` (every bead and coordinate a series; NaN = not seen), and the
-    number of products behind each lag."""
+    number of products behind each lag. The lagged sums are products of FFTs (zero-padded to
+    twice the length: no wrap-around), O(T log T) instead of O(T × max_lag)."""
     r = np.where(ok[:, None, None], np.asarray(residuals_px, float), np.nan)
     r = r.reshape(r.shape[0], -1)
     valid = np.isfinite(r)
     r = np.where(valid, r, 0.0)
     c0 = np.sum(r * r) / max(valid.sum(), 1)
-    kappa = np.zeros(max_lag)
-    pairs = np.zeros(max_lag)
-    for k in range(1, max_lag + 1):
-        both = valid[:-k] & valid[k:]
-        nk = both.sum()
-        pairs[k - 1] = nk
-        kappa[k - 1] = np.sum(r[:-k] * r[k:]) / nk / c0 if nk > 0 and c0 > 0 else 0.0
+    size = 1 << int(np.ceil(np.log2(2 * r.shape[0])))
+
+    def lagged(x):  # Σ_t x[t] x[t+k] pooled over series, k = 1…max_lag
+        f = np.fft.rfft(x, n=size, axis=0)
+        return np.fft.irfft(np.sum(f * np.conj(f), axis=1), n=size)[1:max_lag + 1]
+
+    sums = lagged(r)
+    pairs = np.rint(lagged(valid.astype(float)))
+    good = (pairs > 0) & (c0 > 0)
+    kappa = np.where(good, sums / np.maximum(pairs, 1.0) / max(c0, 1e-300), 0.0)
     return kappa, pairs
 
 
@@ -390,6 +394,31 @@ def _fit_ar1(kappa):
     return best[1], best[2]
 
 
+def _correlated_gain_table(phi, a, num_strengths=120, num_freq=2000):
+    """Variance gain of the smoother under centroid noise that is partly correlated in time,
+    tabulated against the frame's averaging length `L = S/P`.
+
+    Per DOF, in the interior of a long, evenly sampled sequence, the smoother is the
+    stationary filter `H(ω) = 1 / (1 + (2 - 2 cos ω)² / λ)` (the second-difference prior of
+    `_prior_residuals` against a per-frame variance `S`, `λ = q h³ / S`), whose posterior
+    variance is `P = S ∫H` (`∫` = `(1/π) ∫_0^π dω`). Noise of variance `S` with a share `φ`
+    correlated as `aᵏ` (spectrum `f(ω) = (1 - a²) / (1 - 2a cos ω + a²)`) adds
+    `φ S ∫H² (f - 1)` to the error variance: the gain `1 + φ L ∫H² (f - 1)` at `L = 1/∫H`.
+    A boxcar of `L` frames (the previous approximation) over-states it by up to ~1/3 where the
+    noise decorrelates within the window (the smoother's kernel is tapered, not flat), and
+    checked against the dense `M C M` of a 1-D smoother the table is exact to 1e-3.
+    Returns `log L` (increasing) and the gain there."""
+    w = np.concatenate([[0.0], np.geomspace(1e-7, np.pi, num_freq)])
+    symbol = (2.0 - 2.0 * np.cos(w)) ** 2
+    spectrum = (1.0 - a * a) / (1.0 - 2.0 * a * np.cos(w) + a * a)
+    lam = np.geomspace(1e-18, 1e6, num_strengths)[::-1]  # weak prior (L = 1) first
+    h = 1.0 / (1.0 + symbol[None] / lam[:, None])
+    mean = lambda y: np.trapezoid(y, w, axis=-1) / np.pi  # noqa: E731
+    length = 1.0 / mean(h)
+    gain = 1.0 + phi * length * mean(h**2 * (spectrum - 1.0))
+    return np.log(np.maximum(length, 1.0)), np.maximum(gain, 1.0)
+
+
 def _inflate_for_correlated_noise(fit: PoseFit, init: PoseFit, usable, per_cov, big):
     """Widen the smoothed covariances for centroid errors that are correlated in time.
 
@@ -397,10 +426,11 @@ def _inflate_for_correlated_noise(fit: PoseFit, init: PoseFit, usable, per_cov, 
     smoothed variance), which divides white noise by `L` but not a slowly drifting centroid
     error (bead/model mismatch, a moving background): that part passes almost unchanged. The
     residuals of the per-frame solve show it as autocorrelation; `κ(k) ≈ φ aᵏ` is fitted to
-    them and each DOF's variance is multiplied by the boxcar gain of that noise at its `L`
-    (`1 + 2 Σ_{k<L} (1 - k/L) φ aᵏ`: 1 for white noise, → `φ L` for noise that drifts slower
-    than the window). The fit of `κ` is host-side (it needs the per-frame residuals, which do
-    not depend on the smoothed poses); the widening is JAX, so it runs under `jax.grad`."""
+    them and each DOF's variance is multiplied by the smoother's gain for that noise at its
+    `L` (`_correlated_gain_table`: 1 for white noise, → `φ L` for noise that drifts slower
+    than the window). The fit of `κ` and the table are host-side (they need the per-frame
+    residuals, which do not depend on the smoothed poses); the widening is JAX, so it runs
+    under `jax.grad`."""
     num = fit.pose.batch_shape[0]
     ok = usable & np.isin(np.asarray(init.status), _GOOD)
     max_lag = int(min(200, max(num // 3, 1)))
@@ -415,12 +445,15 @@ def _inflate_for_correlated_noise(fit: PoseFit, init: PoseFit, usable, per_cov, 
     se = np.sqrt(np.sum(basis**2 / np.maximum(num_pairs, 1))) / max(np.sum(basis**2), 1e-300)
     if phi <= 3.0 * se:
         return fit
-    cov = _widened(fit.covariance, per_cov, big, phi, a)
+    log_length, gain = _correlated_gain_table(phi, a)
+    dtype = fit.covariance.dtype
+    cov = _widened(fit.covariance, per_cov, big, jnp.asarray(log_length, dtype),
+                   jnp.asarray(gain, dtype))
     return eqx.tree_at(lambda f: f.covariance, fit, cov)
 
 
 @jax.jit
-def _widened(covariance, per_cov, big, phi, a):
+def _widened(covariance, per_cov, big, log_length, gain_table):
     bigj = jnp.asarray(big, covariance.dtype)
     post = jnp.einsum("ij,tjk,lk->til", bigj, covariance, bigj)
     s_dd = jnp.diagonal(jnp.asarray(per_cov), axis1=1, axis2=2)
@@ -428,9 +461,7 @@ def _widened(covariance, per_cov, big, phi, a):
     length = jnp.where(jnp.isfinite(s_dd) & (p_dd > 0), s_dd / jnp.where(p_dd > 0, p_dd, 1.0),
                        1.0)
     length = jnp.maximum(length, 1.0)
-    geo = a / (1.0 - a)
-    tail = a * (1.0 - a**length) / (length * (1.0 - a) ** 2)
-    gain = 1.0 + 2.0 * phi * jnp.clip(geo - tail, 0.0, None)  # (T, 6), detector axes
+    gain = jnp.interp(jnp.log(length), log_length, gain_table)  # (T, 6), detector axes
     # D C D on the detector axes, back to world axes: Bᵀ D B C Bᵀ D B
     m = jnp.einsum("ji,tj,jk->tik", bigj, jnp.sqrt(gain), bigj)
     return jnp.einsum("tij,tjk,tlk->til", m, covariance, m)

@@ -12,7 +12,7 @@ restricted marginal likelihood is
 with `R = diag(1/s²)`, `P₁ = Dᵀ diag(1/h̄) D`, `A = R + P₁/q`, `b = R z`. `A` is pentadiagonal,
 so every evaluation is one O(T) banded Cholesky (`lax.scan`); all DOFs and all grid values of
 `q` run in the same scan. The maximiser is found on a log grid and refined by a parabola
-through the best three points. A DOF that does not move has its likelihood maximised at
+through the best three points (coarse to fine). A DOF that does not move has its likelihood maximised at
 `q → 0`; `q` is floored where the prior is 10⁸ times stiffer than the best-measured frame,
 which already makes that DOF's track a straight line. A DOF with no finite variance at all gets
 the raw scale. (The same criterion as generalised maximum likelihood for smoothing splines,
@@ -106,19 +106,33 @@ def select_strength(z, var, times):
     # density's own units (mm²/s³ or rad²/s³) whatever the unit of `times`
     raw = jnp.nanmedian(jnp.where(both, dz**2 / hbar, jnp.nan), axis=1)
     raw = jnp.where(jnp.isfinite(raw) & (raw > 0), raw, 1.0)
-    exps = jnp.linspace(-10.0, 2.0, 49)
+    # log10 grid of q / raw over [-10, 2] in quarter decades, searched coarse to fine: every
+    # decade first, then the quarter decades within 1.25 decades of the best one. For a
+    # unimodal likelihood this finds the same maximum and neighbours as the full 49-point
+    # grid at half the cost (the scan's work is linear in the number of grid values).
     dofs = z.shape[0]
-    q = (raw[:, None] * 10.0 ** exps[None]).reshape(-1)
-    ll = _loglik(a0, a1, a2, jnp.repeat(r, exps.size, 0), jnp.repeat(z, exps.size, 0), q)
-    ll = ll.reshape(dofs, exps.size)
-    k = jnp.clip(jnp.argmax(ll, axis=1), 1, exps.size - 2)
+
+    def loglik_at(exps):  # exps (D, G) -> (D, G)
+        g = exps.shape[1]
+        q = (raw[:, None] * 10.0 ** exps).reshape(-1)
+        ll = _loglik(a0, a1, a2, jnp.repeat(r, g, 0), jnp.repeat(z, g, 0), q)
+        return ll.reshape(dofs, g)
+
+    coarse = jnp.broadcast_to(jnp.linspace(-10.0, 2.0, 13), (dofs, 13))
+    ll_c = loglik_at(coarse)
+    centre = jnp.clip(coarse[:, 0] + jnp.argmax(ll_c, axis=1), -8.75, 0.75)
+    exps = centre[:, None] + 0.25 * jnp.arange(-5, 6)[None]
+    ll = loglik_at(exps)
+    step = 0.25
+    k = jnp.clip(jnp.argmax(ll, axis=1), 1, exps.shape[1] - 2)
     y0, y1, y2 = (jnp.take_along_axis(ll, (k + d)[:, None], 1)[:, 0] for d in (-1, 0, 1))
     finite = jnp.isfinite(y0) & jnp.isfinite(y1) & jnp.isfinite(y2)
     y0, y1, y2 = (jnp.where(finite, y, 0.0) for y in (y0, y1, y2))
     denom = y0 - 2 * y1 + y2
     ok = finite & (denom < 0)
     shift = jnp.where(ok, 0.5 * (y0 - y2) / jnp.where(ok, denom, -1.0), 0.0)
-    best = exps[k] + jnp.clip(shift, -1.0, 1.0) * (exps[1] - exps[0])
+    best = jnp.take_along_axis(exps, k[:, None], 1)[:, 0] + jnp.clip(shift, -1.0, 1.0) * step
+    ll = jnp.concatenate([ll_c, ll], axis=1)
     # no finite grid point at all (degenerate data): fall back to the raw scale
     best = jnp.where(jnp.any(jnp.isfinite(ll), axis=1), best, 0.0)
     # Beyond a prior-to-data stiffness ratio of 1e8 the track is a straight line already; a
