@@ -77,8 +77,10 @@ from .images import MatchStatus as MatchStatus
 from .images import find_bodies as find_bodies
 from .images import track as track
 from .geometry import BrownConrady as BrownConrady
+from .geometry import BrownConradyPixels as BrownConradyPixels
 from .geometry import CoplanarMarkersWarning as CoplanarMarkersWarning
 from .geometry import IntensifierDistortion as IntensifierDistortion
+from .geometry import pixel_distortion as pixel_distortion
 from .geometry import Pose as Pose
 from .geometry import RigidBody as RigidBody
 from .geometry import XrayGeometry as XrayGeometry

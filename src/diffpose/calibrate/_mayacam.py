@@ -70,8 +70,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import BrownConrady, XrayGeometry
-from ..geometry._distortion import NEWTON_STEPS
+from ..geometry import BrownConrady, BrownConradyPixels, XrayGeometry
 from ._linear import geometry_from_parts
 
 SECTIONS = ("image size", "camera matrix", "rotation", "translation", "undistortion")
@@ -360,45 +359,6 @@ def _is_version2(path) -> bool:
         return True
     lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
     return not lines or any(not re.match(r"^[+\-.\d]", ln) for ln in lines)
-
-
-class BrownConradyPixels(eqx.Module):
-    """A [`BrownConrady`][diffpose.geometry.BrownConrady] lens model in pixels, for the camera
-    `camera_matrix` `K`: `distort(px)` maps ideal pixels to recorded (distorted) ones and
-    `undistort(px)` back, the pixel-to-pixel interface `track(distortion=...)` uses.
-
-    `distort(p) = c + f ⊙ bc.distort((p - c) / f)` with `f = (K[0,0], K[1,1])`,
-    `c = (K[0,2], K[1,2])` (OpenCV's `projectPoints` on normalised coordinates); pixels in
-    diffpose's convention (top-left pixel centre (0, 0)), as in MayaCam / OpenCV.
-    """
-
-    model: BrownConrady
-    focal_px: jnp.ndarray
-    principal_point_px: jnp.ndarray
-
-    coordinates = "pixels"
-
-    def __init__(self, model, camera_matrix):
-        if not isinstance(model, BrownConrady):
-            raise TypeError(f"BrownConradyPixels: model must be a BrownConrady; got "
-                            f"{type(model).__name__}.")
-        k = np.asarray(camera_matrix, np.float64)
-        if k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] == 0 or k[1, 1] == 0:
-            raise ValueError(f"BrownConradyPixels: camera_matrix must be a finite (3, 3) K with "
-                             f"non-zero focal lengths; got shape {k.shape}.")
-        k = k / k[2, 2]
-        self.model = model
-        self.focal_px = jnp.asarray([k[0, 0], k[1, 1]])
-        self.principal_point_px = jnp.asarray([k[0, 2], k[1, 2]])
-
-    def distort(self, pixels) -> jnp.ndarray:
-        """Ideal pixels `(…,2)` → distorted pixels."""
-        return self.model.distort_projection(pixels, self.focal_px, self.principal_point_px)
-
-    def undistort(self, pixels, steps: int = NEWTON_STEPS) -> jnp.ndarray:
-        """Distorted pixels `(…,2)` → ideal pixels (Newton, NaN where no inverse is near)."""
-        return self.model.undistort_pixels(pixels, self.focal_px, self.principal_point_px,
-                                           steps)
 
 
 def _fmt(x: float) -> str:

@@ -306,3 +306,83 @@ class IntensifierDistortion(eqx.Module):
                          steps: int = NEWTON_STEPS):
         """Same as `undistort`."""
         return self.undistort(distorted_px, steps)
+
+
+class BrownConradyPixels(eqx.Module):
+    """A [`BrownConrady`][diffpose.geometry.BrownConrady] lens model in pixels, for the camera
+    `camera_matrix` `K`: `distort(px)` maps ideal pixels to recorded (distorted) ones and
+    `undistort(px)` back, the pixel-to-pixel interface `track(distortion=...)` uses
+    (`pixel_distortion` builds it from an `XrayGeometry`'s `K` when `track` or `find_bodies`
+    is given a bare `BrownConrady`).
+
+    `distort(p) = c + f ⊙ bc.distort((p - c) / f)` with `f = (K[0,0], K[1,1])`,
+    `c = (K[0,2], K[1,2])` (OpenCV's `projectPoints` on normalised coordinates); pixels in
+    diffpose's convention (top-left pixel centre (0, 0)), as in MayaCam / OpenCV.
+    """
+
+    model: BrownConrady
+    focal_px: jnp.ndarray
+    principal_point_px: jnp.ndarray
+
+    coordinates = "pixels"
+
+    def __init__(self, model, camera_matrix):
+        if not isinstance(model, BrownConrady):
+            raise TypeError(f"BrownConradyPixels: model must be a BrownConrady; got "
+                            f"{type(model).__name__}.")
+        k = np.asarray(camera_matrix, np.float64)
+        if k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] == 0 or k[1, 1] == 0:
+            raise ValueError(f"BrownConradyPixels: camera_matrix must be a finite (3, 3) K with "
+                             f"non-zero focal lengths; got shape {k.shape}.")
+        k = k / k[2, 2]
+        self.model = model
+        self.focal_px = jnp.asarray([k[0, 0], k[1, 1]])
+        self.principal_point_px = jnp.asarray([k[0, 2], k[1, 2]])
+
+    def distort(self, pixels) -> jnp.ndarray:
+        """Ideal pixels `(…,2)` → distorted pixels."""
+        return self.model.distort_projection(pixels, self.focal_px, self.principal_point_px)
+
+    def undistort(self, pixels, steps: int = NEWTON_STEPS) -> jnp.ndarray:
+        """Distorted pixels `(…,2)` → ideal pixels (Newton, NaN where no inverse is near)."""
+        return self.model.undistort_pixels(pixels, self.focal_px, self.principal_point_px,
+                                           steps)
+
+
+def camera_matrix(geometry) -> np.ndarray:
+    """The pinhole `K (3, 3)` of an `XrayGeometry` in pixels: focal lengths `SID / spacing`
+    and the principal point (the foot of the source's perpendicular on the detector)."""
+    f = np.asarray(geometry.focal_length_px(), np.float64)
+    c = np.asarray(geometry.principal_point_px, np.float64)
+    return np.array([[f[0], 0.0, c[0]], [0.0, f[1], c[1]], [0.0, 0.0, 1.0]])
+
+
+def pixel_distortion(distortion, geometry):
+    """`distortion` as a pixel-to-pixel model (`distort(px)`: ideal → recorded pixels,
+    `undistort(px)` back), the one interface the image pipeline uses.
+
+    - `None` → `None`;
+    - a [`BrownConrady`][diffpose.geometry.BrownConrady] (normalised camera coordinates, as
+      OpenCV and MayaCam store it) → [`BrownConradyPixels`][diffpose.geometry.BrownConradyPixels]
+      with `geometry`'s `K` (`camera_matrix`); feeding it pixels directly would be wrong by
+      orders of magnitude;
+    - any other object with `distort` and `undistort` methods (`IntensifierDistortion`,
+      `BrownConradyPixels`, XMALab's `LookupDistortion`, a user's own model) is taken to work
+      in pixels and returned as it is (an object whose `coordinates` attribute says otherwise
+      is refused).
+
+    Raises `TypeError` for anything else."""
+    if distortion is None:
+        return None
+    if isinstance(distortion, BrownConrady):
+        return BrownConradyPixels(distortion, camera_matrix(geometry))
+    coords = getattr(distortion, "coordinates", "pixels")
+    if not (callable(getattr(distortion, "distort", None))
+            and callable(getattr(distortion, "undistort", None))):
+        raise TypeError("distortion must be a BrownConrady or a pixel-to-pixel model with "
+                        f"distort(px) and undistort(px) methods; got {type(distortion).__name__}.")
+    if coords != "pixels":
+        raise TypeError(f"distortion {type(distortion).__name__} works in {coords!r} "
+                        "coordinates; wrap it as a pixel-to-pixel model (distort(px), "
+                        "undistort(px)) for the image pipeline.")
+    return distortion

@@ -55,7 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..estimate import PoseFit, Status, initial_pose, solve_pose
-from ..geometry import Pose, RigidBody, XrayGeometry, project
+from ..geometry import Pose, RigidBody, XrayGeometry, pixel_distortion, project
 from ._detect import DetectionParams, detect_blobs
 
 __all__ = ["BodyMatch", "MatchStatus", "find_bodies"]
@@ -637,7 +637,8 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
             reference file: the result's `pixels` follow the given order).
         geometry: the calibrated `XrayGeometry` (ideal pinhole; see `distortion`).
         distortion: optional model with `distort(px)` / `undistort(px)` on `(k, 2)` pixels
-            (e.g. `diffpose.IntensifierDistortion`): detection in the image as given,
+            (e.g. `diffpose.IntensifierDistortion`), or a `BrownConrady`, adapted with
+            `geometry`'s camera matrix (`pixel_distortion`): detection in the image as given,
             matching and poses on undistorted centroids.
         detection: `DetectionParams` for `detect_blobs` (polarity, LoG kernel, criteria).
         radius_px: projected bead radius for detection, pixels; default from the beads' mm
@@ -679,10 +680,10 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
     if tuple(img.shape) != tuple(geometry.shape):
         raise ValueError(f"find_bodies: image shape {img.shape} differs from the geometry's "
                          f"{tuple(geometry.shape)}.")
-    if distortion is not None and not (hasattr(distortion, "distort")
-                                       and hasattr(distortion, "undistort")):
-        raise TypeError("find_bodies: distortion must have distort(px) and undistort(px) "
-                        "methods.")
+    try:
+        distortion = pixel_distortion(distortion, geometry)
+    except TypeError as err:
+        raise TypeError(f"find_bodies: {err}") from None
     if detection is not None and not isinstance(detection, DetectionParams):
         raise TypeError("find_bodies: detection must be a DetectionParams.")
     m_lo, m_hi = _range(magnification, "magnification")

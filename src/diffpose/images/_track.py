@@ -28,7 +28,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from ..estimate import Status, initial_pose, solve_sequence
-from ..geometry import Pose, RigidBody, XrayGeometry
+from ..geometry import Pose, RigidBody, XrayGeometry, pixel_distortion
 from ._detect import DetectionParams, Detections, detect_blobs, detect_markers
 from ._find import find_bodies, initial_pixels
 from ._step import FrameSolver
@@ -859,9 +859,12 @@ def track(frames, bodies: Sequence[RigidBody] | Mapping[str, RigidBody], geometr
         times_s, fps: frame times (s) or a constant frame rate, for the motion test and the
             extrapolation over gaps; neither: frames are taken as evenly spaced and the motion
             test uses `params.max_step_mm` (off by default).
-        distortion: optional image-intensifier distortion model with `distort(px)` and
-            `undistort(px)` methods on `(k, 2)` pixel arrays: detection works in the distorted
-            image, registration on undistorted centroids.
+        distortion: optional distortion model: a pixel-to-pixel one with `distort(px)` and
+            `undistort(px)` on `(k, 2)` pixel arrays (`IntensifierDistortion`,
+            `BrownConradyPixels`, XMALab's `LookupDistortion`), or a `BrownConrady` in
+            normalised coordinates, adapted with `geometry`'s camera matrix
+            (`pixel_distortion`): detection works in the distorted image, registration on
+            undistorted centroids.
         sigma_px: centroid noise for the final solve's covariances (None: estimated).
         progress: show a progress bar (None: on for ≥ 500 frames on a terminal).
 
@@ -894,9 +897,10 @@ def track(frames, bodies: Sequence[RigidBody] | Mapping[str, RigidBody], geometr
                         "sequence of 2D arrays.") from None
     if num == 0:
         raise ValueError("track: no frames.")
-    if distortion is not None and not (hasattr(distortion, "distort")
-                                       and hasattr(distortion, "undistort")):
-        raise TypeError("track: distortion must have distort(px) and undistort(px) methods.")
+    try:
+        distortion = pixel_distortion(distortion, geometry)
+    except TypeError as err:
+        raise TypeError(f"track: {err}") from None
     times = _frame_times(times_s, fps, num)
     tracker = _Tracker(bodies, geometry, params, times, distortion)
     states = [_BodyState(name, b, num, k) for k, (name, b) in enumerate(bodies.items())]
