@@ -210,31 +210,6 @@ def test_static_body_converges(knee):
     assert np.sqrt(np.mean(err[:, 5] ** 2)) < 0.5 * np.sqrt(np.mean(err0[:, 5] ** 2))
 
 
-@pytest.mark.parametrize("length_frames, lam", [(3.0, 1e-1), (20.0, 1e-3), (200.0, 1e-5)])
-def test_correlated_noise_gain_matches_the_dense_smoother(length_frames, lam):
-    """The widening for time-correlated centroid noise: the table's gain at the frame's
-    averaging length `L = S/P` equals the exact variance of the middle frame of a dense 1-D
-    smoother (`M C M` with `M = (I + DᵀD/λ)⁻¹`, `C = (1-φ) I + φ a^|i-j|`) over its posterior
-    variance `P = M_tt`."""
-    from diffpose.estimate._smooth import _correlated_gain_table
-
-    num, phi = 1200, 0.3
-    a = np.exp(-1.0 / length_frames)
-    d = np.diff(np.eye(num), 2, axis=0)
-    m = np.linalg.inv(np.eye(num) + d.T @ d / lam)
-    i = np.arange(num)
-    c = (1 - phi) * np.eye(num) + phi * a ** np.abs(i[:, None] - i[None])
-    mid = num // 2
-    p = m[mid, mid]
-    exact = (p + (m @ c @ m)[mid, mid] - (m @ m)[mid, mid]) / p
-    log_len, gain = _correlated_gain_table(phi, a)
-    assert np.all(np.diff(log_len) >= 0)
-    assert np.interp(np.log(1 / p), log_len, gain) == pytest.approx(exact, rel=2e-3)
-    # white noise is not widened; fully correlated noise is widened by ~ φ L
-    _, white = _correlated_gain_table(0.0, a)
-    np.testing.assert_allclose(white, 1.0)
-
-
 def test_noise_autocorrelation_matches_the_direct_sums():
     from diffpose.estimate._smooth import _noise_autocorrelation
 
@@ -250,3 +225,65 @@ def test_noise_autocorrelation_matches_the_direct_sums():
         prod = x[:-k] * x[k:]
         assert pairs[k - 1] == np.isfinite(prod).sum()
         assert kappa[k - 1] == pytest.approx(np.nanmean(prod) / c0, rel=1e-10, abs=1e-14)
+
+
+def test_band_powers_add_up_to_the_mean_square():
+    """Parseval: the frequency bands of `_band_powers` partition the mean square of the series
+    over the frames `ok` (zero elsewhere), per DOF and per probe."""
+    from diffpose.estimate._smooth import _band_powers
+
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(3, 200, 6)) * np.arange(1, 7)
+    ok = rng.random(200) < 0.8
+    cutoff = jnp.asarray([0.01, 0.05, 0.2, 0.5, 1.0, 3.0])
+    bands = np.asarray(_band_powers(jnp.asarray(x), jnp.asarray(ok), cutoff))
+    want = np.sum(np.where(ok[None, :, None], x, 0.0) ** 2, axis=1) / ok.sum()
+    np.testing.assert_allclose(bands.sum(-2), want, rtol=1e-10)
+    assert np.all(bands >= 0)
+
+
+def test_noise_probes_and_reported_covariance_over_repeated_noise(monkeypatch):
+    """One smooth trajectory (a knee flexion at 250 frames/s, 6 beads, body origin at the
+    beads, white noise), 64 noise draws at the strength chosen on the first:
+
+    - the smoother's noise variance from the fixed probes (`_noise_probes`, what the reported
+      covariance is built on) is the variance of the smoothed poses over the draws within 20 %
+      for every DOF (measured: within 4 %); the posterior marginal `P`, reported before, is
+      1.14-1.38 times it here (the prior's own uncertainty, which a fixed smooth motion does
+      not have);
+    - the reported covariance never under-states the error: mean squared error over reported
+      variance <= 1.25 for every DOF."""
+    from diffpose.estimate import _smooth
+
+    case = dp.simulate.motion_case("knee", fps=250.0, duration_s=2.0, num_beads=6,
+                                   origin_offset_mm=0.0, seed=101)
+    frame = np.asarray(case.geometry.detector_frame())
+    seen = []
+    original = _smooth._calibrate_covariance
+
+    def spy(fit, per_frame, per_cov, big, usable, probes):
+        big_j = jnp.asarray(big)
+        post = jnp.einsum("ij,tjk,lk->til", big_j, fit.covariance, big_j)
+        seen.append((np.mean(np.asarray(probes[1]) ** 2, axis=(0, 1)),
+                     np.mean(np.diagonal(np.asarray(post), axis1=1, axis2=2), axis=0)))
+        return original(fit, per_frame, per_cov, big, usable, probes)
+
+    monkeypatch.setattr(_smooth, "_calibrate_covariance", spy)
+    q, errs, rep = None, [], []
+    for k in range(64):
+        px = dp.simulate.noisy_pixels(case, 0.15, drift_px=0.0, seed=9000 + k)
+        fit = dp.solve_smoothed(case.body, px, case.geometry, times_s=case.times_s,
+                                smoothing=q)
+        q = np.asarray(fit.smoothing) if q is None else q
+        e = np.asarray(case.poses.local(fit.pose))
+        errs.append(np.c_[e[:, :3] @ frame.T, e[:, 3:] @ frame.T])
+        rep.append(np.diagonal(np.asarray(fit.covariance_detector(case.geometry)), axis1=1,
+                               axis2=2))
+    errs = np.asarray(errs)
+    noise_mc = np.mean(np.var(errs, axis=0, ddof=1), axis=0)
+    noise_probes = np.mean([n for n, _ in seen[1:]], axis=0)
+    posterior = np.mean([p for _, p in seen[1:]], axis=0)
+    np.testing.assert_allclose(noise_probes / noise_mc, 1.0, atol=0.2)
+    assert np.mean(posterior / noise_mc) > 1.2, posterior / noise_mc
+    under = np.mean(errs**2, axis=(0, 1)) / np.mean(rep, axis=(0, 1))
+    assert np.all(under <= 1.25), under

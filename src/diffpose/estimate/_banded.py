@@ -215,13 +215,18 @@ class BandedSequenceSolver(lx.AbstractLinearSolver):
                                                          vector["prior"]))
         else:
             rhs = vector
-        s = state.lowers.shape[0]
-        pad = s * SUPER - t
-        rhs = jnp.concatenate([rhs, jnp.zeros((pad, 6), rhs.dtype)]).reshape(s, 6 * SUPER)
-        x = block_tridiagonal_solve(state.lowers, state.cs, rhs).reshape(-1, 6)[:t]
+        x = self.solve_normal(state, rhs)
         ok = jnp.all(jnp.isfinite(x))
         result = lx.RESULTS.where(ok, lx.RESULTS.successful, lx.RESULTS.singular)
         return jnp.where(ok, x, 0.0), result, {}
+
+    def solve_normal(self, state: BandedState, rhs):
+        """`(JᵀJ)⁻¹ rhs` for a right-hand side `(T, 6)` already in parameter space."""
+        t = self.num_frames
+        s = state.lowers.shape[0]
+        pad = s * SUPER - t
+        rhs = jnp.concatenate([rhs, jnp.zeros((pad, 6), rhs.dtype)]).reshape(s, 6 * SUPER)
+        return block_tridiagonal_solve(state.lowers, state.cs, rhs).reshape(-1, 6)[:t]
 
     def transpose(self, state, options):
         if state.frames is not None:

@@ -19,6 +19,8 @@ inversion), so frames bridged across a gap get an honestly growing uncertainty.
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -322,38 +324,95 @@ def _scatter_ratio(pose: Pose, covariance, per_frame: Pose, per_cov, big, usable
     return worst, gain
 
 
-def _add_unresolved_motion(fit: PoseFit, per_frame: Pose, per_cov, big, usable):
-    """Add to each DOF's variance the motion the prior does not follow.
+def _calibrate_covariance(fit: PoseFit, per_frame: Pose, per_cov, big, usable, probes):
+    """The reported covariance: the smoothed track's noise variance plus its estimated bias,
+    not the posterior `P` of the motion prior.
 
-    A motion far below the per-frame noise on a DOF that the prior holds stiff (a tremor, a
-    small fast oscillation, the second-order coupling of two large rotations) is cut by the
-    smoother without the relaxation test being able to reject the prior, yet it is large next
-    to the smoothed SD. It shows as frame-to-frame scatter of the per-frame poses about the
-    track beyond `S - P`: its size, `τ² = max(mean(d²) - mean(S - P), 0)` (an unbiased risk
-    estimate of the smoothed track's mean squared error, less the `P` it already reports), is
-    added to the DOF's variance in every frame (the truth is the track plus that unresolved
-    motion). The positive part is added whatever its significance: with a 2-SE threshold, 20
-    trials of a near-static body at 30 frames/s (tremor comparable to the per-frame noise)
-    covered 67% instead of 95% in plane, 90% without it; where there is no such motion the
-    positive part of a zero-mean estimate widened the intervals by at most 1.3 points of
-    coverage (knee, impact). Written in JAX so that it runs under `jax.grad` of the smoothed
-    poses."""
-    if int(np.sum(usable)) < 10:
-        return fit
-    cov = _with_unresolved_motion(fit.pose, fit.covariance, per_frame, per_cov, big, usable)
+    `P` (the marginal of the joint posterior) counts the prior's own uncertainty: under the
+    prior the truth could wiggle within it. A real trajectory is one fixed motion: over
+    repeated noise its error is the smoother's noise variance `N` plus the squared bias `b²`
+    of what the prior does not follow. On a smooth knee at 1,000 frames/s `N` is 0.6–0.9 of `P`
+    for white noise and `b²` ~ 0; with the slow centroid drift of the motion library `N` is up
+    to 3–4× `P` in the out-of-plane rotations; at the reversals of a chewing cycle `b²` is
+    several times `P`. So, per DOF on the detector axes:
+
+    - `N = ρ P` with `ρ = Σ N / Σ P` over the usable frames, `N` from the probes of
+      `_noise_probes` (the linearised joint smoother's exact response to the fitted noise
+      model, time-correlated drift and the coupling between DOFs included; a per-DOF
+      stationary formula was off by 2–3× for the drift). A frame bridged by the prior keeps
+      at least `P` (its error is the motion in the gap, which is what `P` describes);
+    - `b²`: the power of the per-frame-minus-smoothed scatter `d` beyond what the probes
+      show for noise alone (`e - x`), in frequency bands (`_band_powers`): below 4× the
+      smoother's cut-off (`ω_c` ≈ 2.8 / L rad per frame, `L = S/P`), where the bias of a
+      smooth motion lives and the noise of `d` is small, its positive part; in each octave
+      above, its excess where it exceeds one standard error of the noise-only power (from the
+      spread over the probes): a tremor or the second-order coupling of two fast rotations
+      shows there. The full-band positive part (the previous estimate) had an SD of ~5 `P` at
+      `L` ~ 170 and widened smooth tracks 3-fold (coverage 0.98–1.00); a 3-SE test in the
+      upper octaves left a chewing rotation at 30 frames/s at 0.77. Added to every frame, on
+      sequences of at least 10 usable frames.
+
+    Written in JAX so that it runs under `jax.grad` of the smoothed poses."""
+    cov = _calibrated(fit.pose, fit.covariance, per_frame, per_cov, big, usable, probes,
+                      int(np.sum(usable)) >= 10)
     return eqx.tree_at(lambda f: f.covariance, fit, cov)
 
 
-@jax.jit
-def _with_unresolved_motion(pose, covariance, per_frame, per_cov, big, usable):
-    d, _, _, expect, ok = _scatter_terms(pose, covariance, per_frame, per_cov, big, usable)
-    cnt = jnp.maximum(jnp.sum(ok), 1)
-    e = jnp.sum(jnp.where(ok[:, None], expect, 0.0), 0) / cnt
-    excess = jnp.sum(jnp.where(ok[:, None], d**2, 0.0), 0) / cnt - e
-    tau2 = jnp.maximum(excess, 0.0)
-    big = jnp.asarray(big, covariance.dtype)
-    add = big.T @ jnp.diag(tau2) @ big  # world axes
-    return covariance + add
+# an octave above 4 ω_c counts where its excess power exceeds this many standard errors of
+# its noise-only power (motion library, 12 cases x 6 DOFs: 1 SE left 1% of the cells below
+# 0.93 coverage, the lowest 0.91; 2 SE and 3 SE left the chewing rotation about the detector's
+# v axis at 30 frames/s at 0.86 and 0.77, the price of fewer over-covered cells; 3 SE from
+# 16 ω_c up left a near-static body's tremor at 30 frames/s at 0.86, the tremor and the
+# chewing's coupling sit there)
+_BAND_SE = 1.0
+_NUM_BANDS = 12  # octaves above the smoother's cut-off (enough for L up to ~10⁴ frames)
+
+
+def _band_powers(x, ok, cutoff):
+    """Mean power per frame of `x (..., T, 6)` (zero outside the frames `ok`) in frequency
+    bands per DOF: `[0, 4 ω_c)`, then octaves `[2ʲ ω_c, 2ʲ⁺¹ ω_c)`, j = 2…, with `ω_c =
+    cutoff (6,)` in rad per frame. `(..., _NUM_BANDS, 6)`; they sum to the mean of `x²` over
+    `ok` (Parseval)."""
+    num = x.shape[-2]
+    size = 1 << int(np.ceil(np.log2(num)))
+    spec = jnp.fft.rfft(jnp.where(ok[:, None], x, 0.0), n=size, axis=-2)
+    power = jnp.abs(spec) ** 2
+    weight = jnp.full(power.shape[-2], 2.0).at[0].set(1.0)
+    if size % 2 == 0:
+        weight = weight.at[-1].set(1.0)
+    power = power * weight[:, None] / (size * jnp.maximum(jnp.sum(ok), 1))
+    omega = 2.0 * jnp.pi * jnp.fft.rfftfreq(size)
+    rel = omega[:, None] / cutoff[None]  # (F, 6)
+    band = jnp.clip(jnp.floor(jnp.log2(jnp.maximum(rel, 1e-30))), 1.0, _NUM_BANDS) - 1.0
+    onehot = (band[..., None] == jnp.arange(_NUM_BANDS)).astype(x.dtype)  # (F, 6, B)
+    return jnp.moveaxis(jnp.einsum("...fd,fdb->...db", power, onehot), -1, -2)
+
+
+@functools.partial(jax.jit, static_argnums=(7,))
+def _calibrated(pose, covariance, per_frame, per_cov, big, usable, probes, with_bias):
+    d, s_dd, p_dd, _, ok = _scatter_terms(pose, covariance, per_frame, per_cov, big, usable)
+    bigj = jnp.asarray(big, covariance.dtype)
+    okf = ok[:, None].astype(covariance.dtype)
+    e, x = probes
+    rho = jnp.sum(okf * jnp.mean(x**2, 0), 0) / jnp.maximum(jnp.sum(okf * p_dd, 0), 1e-300)
+    if with_bias:
+        length = jnp.where(ok[:, None], s_dd / jnp.where(p_dd > 0, p_dd, 1.0), jnp.nan)
+        cutoff = 2.83 / jnp.maximum(jnp.nanmedian(length, 0), 1.0)
+        data = _band_powers(d, ok, cutoff)  # (B, 6)
+        noise = _band_powers(e - x, ok, cutoff)  # (K, B, 6)
+        excess = data - jnp.mean(noise, 0)
+        se = jnp.std(noise, 0, ddof=1)
+        upper = (jnp.arange(_NUM_BANDS) > 0)[:, None] & (excess > _BAND_SE * se)
+        b2 = jnp.maximum(excess[0], 0.0) + jnp.sum(jnp.where(upper, excess, 0.0), 0)
+    else:
+        b2 = jnp.zeros(6, covariance.dtype)
+    # D C D on the detector axes, back to world axes (Bᵀ D B C Bᵀ D B), plus the bias. A
+    # frame bridged by the prior (no usable measurement) keeps at least its posterior
+    # variance: its error is the motion in the gap, which is what P describes
+    scale = jnp.where(usable[:, None], rho[None], jnp.maximum(rho, 1.0)[None])  # (T, 6)
+    m = jnp.einsum("ji,tj,jk->tik", bigj, jnp.sqrt(scale), bigj)
+    cov = jnp.einsum("tij,tjk,tlk->til", m, covariance, m)
+    return cov + (bigj.T @ jnp.diag(b2) @ bigj)[None]
 
 
 def _noise_autocorrelation(residuals_px, ok, max_lag):
@@ -394,48 +453,22 @@ def _fit_ar1(kappa):
     return best[1], best[2]
 
 
-def _correlated_gain_table(phi, a, num_strengths=120, num_freq=2000):
-    """Variance gain of the smoother under centroid noise that is partly correlated in time,
-    tabulated against the frame's averaging length `L = S/P`.
-
-    Per DOF, in the interior of a long, evenly sampled sequence, the smoother is the
-    stationary filter `H(ω) = 1 / (1 + (2 - 2 cos ω)² / λ)` (the second-difference prior of
-    `_prior_residuals` against a per-frame variance `S`, `λ = q h³ / S`), whose posterior
-    variance is `P = S ∫H` (`∫` = `(1/π) ∫_0^π dω`). Noise of variance `S` with a share `φ`
-    correlated as `aᵏ` (spectrum `f(ω) = (1 - a²) / (1 - 2a cos ω + a²)`) adds
-    `φ S ∫H² (f - 1)` to the error variance: the gain `1 + φ L ∫H² (f - 1)` at `L = 1/∫H`.
-    A boxcar of `L` frames (the previous approximation) over-states it by up to ~1/3 where the
-    noise decorrelates within the window (the smoother's kernel is tapered, not flat), and
-    checked against the dense `M C M` of a 1-D smoother the table is exact to 1e-3.
-    Returns `log L` (increasing) and the gain there."""
-    w = np.concatenate([[0.0], np.geomspace(1e-7, np.pi, num_freq)])
-    symbol = (2.0 - 2.0 * np.cos(w)) ** 2
-    spectrum = (1.0 - a * a) / (1.0 - 2.0 * a * np.cos(w) + a * a)
-    lam = np.geomspace(1e-18, 1e6, num_strengths)[::-1]  # weak prior (L = 1) first
-    h = 1.0 / (1.0 + symbol[None] / lam[:, None])
-    mean = lambda y: np.trapezoid(y, w, axis=-1) / np.pi  # noqa: E731
-    length = 1.0 / mean(h)
-    gain = 1.0 + phi * length * mean(h**2 * (spectrum - 1.0))
-    return np.log(np.maximum(length, 1.0)), np.maximum(gain, 1.0)
-
-
-def _inflate_for_correlated_noise(fit: PoseFit, init: PoseFit, usable, per_cov, big):
-    """Widen the smoothed covariances for centroid errors that are correlated in time.
+def _noise_model(init: PoseFit, usable, correlated_noise: bool):
+    """`(φ, a)`: the share of the centroid noise's variance that is correlated in time and
+    its lag-one correlation, `κ(k) ≈ φ aᵏ` fitted to the autocorrelation of the per-frame
+    solve's residuals; `(0, 0)` (white noise) unless the residuals show a correlation beyond
+    their sampling noise, or with `correlated_noise=False`.
 
     The motion prior averages each DOF over an effective `L = S/P` frames (per-frame over
     smoothed variance), which divides white noise by `L` but not a slowly drifting centroid
-    error (bead/model mismatch, a moving background): that part passes almost unchanged. The
-    residuals of the per-frame solve show it as autocorrelation; `κ(k) ≈ φ aᵏ` is fitted to
-    them and each DOF's variance is multiplied by the smoother's gain for that noise at its
-    `L` (`_correlated_gain_table`: 1 for white noise, → `φ L` for noise that drifts slower
-    than the window). The fit of `κ` and the table are host-side (they need the per-frame
-    residuals, which do not depend on the smoothed poses); the widening is JAX, so it runs
-    under `jax.grad`."""
-    num = fit.pose.batch_shape[0]
+    error (bead/model mismatch, a moving background): that part passes almost unchanged.
+    `_noise_probes` draws noise of this model through the smoother, so the reported
+    covariances carry it. Host-side: the residuals do not depend on the smoothed poses."""
+    num = init.pose.batch_shape[0]
     ok = usable & np.isin(np.asarray(init.status), _GOOD)
     max_lag = int(min(200, max(num // 3, 1)))
-    if ok.sum() < 10 or max_lag < 2:
-        return fit
+    if not correlated_noise or ok.sum() < 10 or max_lag < 2:
+        return np.zeros(2)
     kappa, num_pairs = _noise_autocorrelation(init.residuals_px, ok, max_lag)
     phi, a = _fit_ar1(kappa)
     # only a correlation the residuals show beyond their sampling noise (3 SE of the fitted
@@ -444,27 +477,8 @@ def _inflate_for_correlated_noise(fit: PoseFit, init: PoseFit, usable, per_cov, 
     basis = a ** np.arange(1, max_lag + 1)
     se = np.sqrt(np.sum(basis**2 / np.maximum(num_pairs, 1))) / max(np.sum(basis**2), 1e-300)
     if phi <= 3.0 * se:
-        return fit
-    log_length, gain = _correlated_gain_table(phi, a)
-    dtype = fit.covariance.dtype
-    cov = _widened(fit.covariance, per_cov, big, jnp.asarray(log_length, dtype),
-                   jnp.asarray(gain, dtype))
-    return eqx.tree_at(lambda f: f.covariance, fit, cov)
-
-
-@jax.jit
-def _widened(covariance, per_cov, big, log_length, gain_table):
-    bigj = jnp.asarray(big, covariance.dtype)
-    post = jnp.einsum("ij,tjk,lk->til", bigj, covariance, bigj)
-    s_dd = jnp.diagonal(jnp.asarray(per_cov), axis1=1, axis2=2)
-    p_dd = jnp.diagonal(post, axis1=1, axis2=2)
-    length = jnp.where(jnp.isfinite(s_dd) & (p_dd > 0), s_dd / jnp.where(p_dd > 0, p_dd, 1.0),
-                       1.0)
-    length = jnp.maximum(length, 1.0)
-    gain = jnp.interp(jnp.log(length), log_length, gain_table)  # (T, 6), detector axes
-    # D C D on the detector axes, back to world axes: Bᵀ D B C Bᵀ D B
-    m = jnp.einsum("ji,tj,jk->tik", bigj, jnp.sqrt(gain), bigj)
-    return jnp.einsum("tij,tjk,tlk->til", m, covariance, m)
+        return np.zeros(2)
+    return np.array([phi, a])
 
 
 # statuses of the per-frame solve whose pose is a measurement worth keeping; every other
@@ -505,9 +519,9 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
             the Gaussian solution's, so that impacts and abrupt reversals are not flattened
             (if that solve does not converge the Gaussian one is returned); a number (or 6)
             sets the threshold in units of the prior's SD; `None` keeps the prior Gaussian.
-        correlated_noise: widen the covariances for centroid errors that are correlated in
-            time (estimated from the autocorrelation of the per-frame residuals; see
-            `_inflate_for_correlated_noise`). White noise leaves them unchanged.
+        correlated_noise: let the covariances carry centroid errors that are correlated in
+            time (a share of the noise and its correlation fitted to the autocorrelation of
+            the per-frame residuals, `_noise_model`); `False` treats the noise as white.
         max_steps, rtol, atol: optimistix Gauss–Newton settings.
 
     With `smoothing=None` each DOF's strength is first chosen by maximum marginal likelihood of
@@ -522,8 +536,11 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
     the orientation of its axes or of the world frame.
 
     Returns:
-        `PoseFit` with the smoothed poses, `covariance` = the marginal covariance of each frame
-        under the joint posterior, `smoothing` = the densities used (per unit of `times_s`).
+        `PoseFit` with the smoothed poses, `covariance` = each frame's error covariance over
+        repeated noise (the smoother's noise variance, by fixed random probes through the
+        joint smoother, plus its estimated squared bias: `_calibrate_covariance`; frames
+        bridged by the prior keep at least their posterior marginal), `smoothing` = the
+        densities used (per unit of `times_s`).
         Statuses: `OK`; `INTERPOLATED` for bridged frames; `HIGH_RESIDUAL` where a frame's
         markers fail the same χ² test as in `solve_sequence` against the smoothed pose;
         `NOT_CONVERGED` for every frame if the joint solve fails.
@@ -669,7 +686,9 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
     start = y_m if bool(ok_m) else y0
     core_args = (base, markers, px_safe, weights_j, cam, inv_sigma, tau_j, frame,
                  jnp.sqrt(jnp.asarray(q_tau, dtype)), huber_j)
-    settings = (jnp.asarray(usable_p), real, int(max_steps), float(rtol), float(atol))
+    noise_model = _noise_model(init, usable, correlated_noise)
+    settings = (jnp.asarray(usable_p), real, jnp.asarray(noise_model, dtype), int(max_steps),
+                float(rtol), float(atol))
     no_huber = jnp.full((6,), jnp.inf, dtype)
     # c = inf makes the pseudo-Huber loss exactly quadratic; passing an array in every pass
     # keeps one compiled executable for all of them
@@ -686,18 +705,17 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
     else:
         c = None
     if c is None:
-        fit = _smoothed_core(*core_args, no_huber, start, *settings)
+        fit, probes = _smoothed_core(*core_args, no_huber, start, *settings)
     else:
-        fit = _smoothed_core(*core_args, c, start, *settings)
+        fit, probes = _smoothed_core(*core_args, c, start, *settings)
         if not bool(fit.converged[0]):
             # should the robust solve not converge, the Gaussian solution is returned rather
             # than an unconverged one
-            gauss = _smoothed_core(*core_args, no_huber, start, *settings)
-            fit = gauss if bool(gauss.converged[0]) else fit
-    fit = _unpad(fit, num)
-    fit = _add_unresolved_motion(fit, init_pose, per_cov, big, usable)
-    if correlated_noise:
-        fit = _inflate_for_correlated_noise(fit, init, usable, per_cov, big)
+            gauss, g_probes = _smoothed_core(*core_args, no_huber, start, *settings)
+            if bool(gauss.converged[0]):
+                fit, probes = gauss, g_probes
+    fit, probes = _unpad((fit, probes), num)
+    fit = _calibrate_covariance(fit, init_pose, per_cov, big, usable, probes)
     return _finish(fit, centroid, sigma, h_unit)
 
 
@@ -722,8 +740,9 @@ def _huber_threshold(acc, ok, num: int):
 
 
 @eqx.filter_jit
-def _unpad(fit: PoseFit, num: int) -> PoseFit:
-    return fit[:num]
+def _unpad(fit_probes, num: int):
+    fit, (e, x) = fit_probes
+    return fit[:num], (e[:, :num], x[:, :num])
 
 
 @jax.jit
@@ -787,7 +806,7 @@ def _model_solution(frames, prior, res, base, y_lin, sqrt_q, times, frame):
 
 @eqx.filter_jit
 def _smoothed_core(base, markers, pixels, weights, cam, inv_sigma, times, frame, sqrt_q, huber,
-                   prior_huber, y0, usable, real, max_steps, rtol, atol):
+                   prior_huber, y0, usable, real, noise_model, max_steps, rtol, atol):
     num = pixels.shape[0]
     solver_lin = BandedSequenceSolver(num)
     solver = optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=solver_lin)
@@ -804,6 +823,7 @@ def _smoothed_core(base, markers, pixels, weights, cam, inv_sigma, times, frame,
     op = lx.FunctionLinearOperator(jvp, jax.eval_shape(lambda: y))
     state = solver_lin.init(op, {})
     cov = _tangent_covariance(y, solver_lin.marginal_covariances(state))
+    probes = _noise_probes(solver_lin, state, usable, real, frame, noise_model)
 
     res = jax.vmap(lambda p, px, w: linearise(p, markers, px, w, cam).residuals())(
         poses, pixels, weights)
@@ -828,4 +848,55 @@ def _smoothed_core(base, markers, pixels, weights, cam, inv_sigma, times, frame,
         alternative_cost=jnp.full((num,), nan),
         smoothing=sqrt_q**2,
     )
-    return fit
+    return fit, probes
+
+
+def _num_probes(num_frames: int) -> int:
+    """Probes per call: 64 up to 512 frames (where they cost nothing), 16 at 2,048, 8 from
+    4,096 frames on (their frames give many independent samples; ~60 ms at 10,240)."""
+    return int(np.clip(32768 // max(num_frames, 1), 8, 64))
+
+
+def _noise_probes(solver, state, usable, real, frame, noise_model):
+    """The smoother's response to the centroid noise, by fixed random draws: per draw `ε`
+    (unit pixel residual noise on every visible marker of a real frame, a share `φ` of its
+    variance correlated from frame to frame as `aᵏ`, `noise_model = (φ, a)` as
+    `_noise_model` fits it to the per-frame residuals), the per-frame least-squares poses'
+    noise `e = F⁻¹ Jᵀε` (frame by frame) and the smoothed track's `x = M Jᵀε` (one banded
+    solve with the factor at the solution, `M` its inverse). On the detector axes, `(K, T, 6)`
+    each: `mean(x²)` is the smoothed poses' noise variance (the exact response of the
+    linearised joint smoother, its coupling of rotations and translations included, which a
+    per-DOF formula misses by up to 2-3x for slowly drifting noise), and `e - x` is what the
+    per-frame-minus-smoothed scatter is when the track has no bias. Fixed key: the same draws
+    in every call (deterministic results, one compiled executable per size bucket)."""
+    jf = state.frames  # (T, m, 6): the frame rows of J (whitened), zeros for hidden markers
+    num = jf.shape[0]
+    shape = (_num_probes(num), num, 6)
+    info = jnp.einsum("tmi,tmj->tij", jf, jf)
+    measured = usable & real
+    chol = jnp.linalg.cholesky(jnp.where(measured[:, None, None], info,
+                                         jnp.eye(6, dtype=jf.dtype)))
+    k_white, k_slow = jax.random.split(jax.random.PRNGKey(0))
+    white = jax.random.normal(k_white, shape, jf.dtype)
+    phi, a = noise_model[0], noise_model[1]
+
+    def ar1(kicks):
+        def step(prev, kick):
+            nxt = a * prev + jnp.sqrt(1.0 - a * a) * kick
+            return nxt, nxt
+
+        _, rest = jax.lax.scan(step, kicks[:, 0], jnp.moveaxis(kicks[:, 1:], 1, 0))
+        return jnp.concatenate([kicks[:, :1], jnp.moveaxis(rest, 0, 1)], axis=1)
+
+    slow = jax.lax.cond(phi > 0, lambda: ar1(jax.random.normal(k_slow, shape, jf.dtype)),
+                        lambda: jnp.zeros(shape, jf.dtype))
+    xi = jnp.sqrt(1.0 - phi) * white + jnp.sqrt(phi) * slow
+    # Jᵀε of pixel noise ε is N(0, F) per frame, F = JᵀJ = C Cᵀ: drawn as C ξ (6 normals a
+    # frame instead of one per residual; the time correlation is carried by ξ, exact while the
+    # Jacobian changes little over the correlation time)
+    g = jnp.where(measured[None, :, None], jnp.einsum("tij,ktj->kti", chol, xi), 0.0)
+    x = jax.vmap(lambda r: solver.solve_normal(state, r))(g)
+    e = jnp.moveaxis(jax.scipy.linalg.cho_solve((chol, True), jnp.moveaxis(g, 0, -1)), -1, 0)
+    e = jnp.where(measured[None, :, None], e, 0.0)
+    big = _detector_block(frame)
+    return e @ big.T, x @ big.T
