@@ -359,8 +359,8 @@ def _calibrate_covariance(fit: PoseFit, per_frame: Pose, per_cov, big, usable, p
 
 
 # an octave above 4 ω_c counts where its excess power exceeds this many standard errors of
-# its noise-only power (motion library, 12 cases x 6 DOFs: 1 SE left 1% of the cells below
-# 0.93 coverage, the lowest 0.91; 2 SE and 3 SE left the chewing rotation about the detector's
+# its noise-only power (motion library, 12 cases x 6 DOFs: 1 SE left 3% of the cells below
+# 0.93 coverage, the lowest 0.927; 2 SE and 3 SE left the chewing rotation about the detector's
 # v axis at 30 frames/s at 0.86 and 0.77, the price of fewer over-covered cells; 3 SE from
 # 16 ω_c up left a near-static body's tremor at 30 frames/s at 0.86, the tremor and the
 # chewing's coupling sit there)
