@@ -2,6 +2,8 @@
 `BrownConrady` (normalised camera coordinates, as OpenCV and MayaCam store it) given to
 `track` or `find_bodies` is adapted with the geometry's camera matrix, never fed pixels."""
 
+import re
+
 import cv2
 import numpy as np
 import pytest
@@ -59,7 +61,8 @@ class _Normalised:
 def test_models_that_are_not_pixel_to_pixel_are_refused(bad, words):
     seq = dp.simulate.knee_flexion_sequence(cycles=0.1, seed=0)
     frames = np.zeros((3,) + tuple(seq.geometry.shape), np.uint16)
-    with pytest.raises(TypeError, match="track: .*" + words.replace("(", r"\(").replace(")", r"\)")):
+    pattern = "track: .*" + re.escape(words)
+    with pytest.raises(TypeError, match=pattern):
         dp.track(frames, {"femur": seq.femur}, seq.geometry, distortion=bad)
     with pytest.raises(TypeError, match="find_bodies: "):
         dp.find_bodies(frames[0], {"femur": seq.femur}, seq.geometry, distortion=bad)

@@ -872,7 +872,11 @@ def _noise_probes(solver, state, usable, real, frame, noise_model):
     jf = state.frames  # (T, m, 6): the frame rows of J (whitened), zeros for hidden markers
     num = jf.shape[0]
     shape = (_num_probes(num), num, 6)
-    info = jnp.einsum("tmi,tmj->tij", jf, jf)
+    # the per-frame information on the detector axes (u, v, out-of-plane for the rotation and
+    # the translation), so that the draws, and with them the reported covariances, do not
+    # depend on the orientation of the world frame
+    big = _detector_block(frame)
+    info = jnp.einsum("ij,tjk,lk->til", big, jnp.einsum("tmi,tmj->tij", jf, jf), big)
     measured = usable & real
     chol = jnp.linalg.cholesky(jnp.where(measured[:, None, None], info,
                                          jnp.eye(6, dtype=jf.dtype)))
@@ -894,9 +898,9 @@ def _noise_probes(solver, state, usable, real, frame, noise_model):
     # Jᵀε of pixel noise ε is N(0, F) per frame, F = JᵀJ = C Cᵀ: drawn as C ξ (6 normals a
     # frame instead of one per residual; the time correlation is carried by ξ, exact while the
     # Jacobian changes little over the correlation time)
-    g = jnp.where(measured[None, :, None], jnp.einsum("tij,ktj->kti", chol, xi), 0.0)
-    x = jax.vmap(lambda r: solver.solve_normal(state, r))(g)
-    e = jnp.moveaxis(jax.scipy.linalg.cho_solve((chol, True), jnp.moveaxis(g, 0, -1)), -1, 0)
-    e = jnp.where(measured[None, :, None], e, 0.0)
-    big = _detector_block(frame)
-    return e @ big.T, x @ big.T
+    g_det = jnp.where(measured[None, :, None], jnp.einsum("tij,ktj->kti", chol, xi), 0.0)
+    x = jax.vmap(lambda r: solver.solve_normal(state, r @ big))(g_det)  # world axes
+    e_det = jnp.moveaxis(jax.scipy.linalg.cho_solve((chol, True), jnp.moveaxis(g_det, 0, -1)),
+                         -1, 0)
+    e_det = jnp.where(measured[None, :, None], e_det, 0.0)
+    return e_det, x @ big.T
