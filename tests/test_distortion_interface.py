@@ -16,13 +16,23 @@ def _geometry():
     return dp.XrayGeometry.from_sid(1100.0, 0.4, (500, 500), principal_point_px=(240.0, 262.0))
 
 
-def test_camera_matrix_reproduces_the_projection():
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_camera_matrix_reproduces_the_projection(mirrored):
+    """`camera_matrix` is the `K` of `calibrate.geometry_to_camera_matrix` (OpenCV's, with a
+    proper rotation: a mirrored read-out gets a negative `K[1,1]`) and with its `R, t`
+    reproduces `project`."""
     g = _geometry()
+    if mirrored:
+        g = dp.XrayGeometry(g.source_mm, g.detector_origin_mm, g.detector_u, -g.detector_v,
+                            g.pixel_spacing_mm, g.shape)
     k = camera_matrix(g)
+    k_cv, rot, t = dp.calibrate.geometry_to_camera_matrix(g)
+    np.testing.assert_array_equal(k, k_cv)
+    assert (k[1, 1] < 0) == mirrored
     rng = np.random.default_rng(0)
     pts = np.asarray(g.source_mm) + rng.uniform(-60, 60, (20, 3)) + 800.0 * np.asarray(
         g.detector_normal)
-    cam = (pts - np.asarray(g.source_mm)) @ np.asarray(g.detector_frame()).T
+    cam = pts @ rot.T + t
     uv = (cam @ k.T)[:, :2] / cam[:, 2:]
     np.testing.assert_allclose(uv, np.asarray(dp.project(g, pts)), atol=1e-9)
 

@@ -66,11 +66,9 @@ import math
 import re
 from pathlib import Path
 
-import equinox as eqx
-import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import BrownConrady, BrownConradyPixels, XrayGeometry
+from ..geometry import BrownConrady, BrownConradyPixels, XrayGeometry, camera_matrix
 from ._linear import geometry_from_parts
 
 SECTIONS = ("image size", "camera matrix", "rotation", "translation", "undistortion")
@@ -189,12 +187,9 @@ def geometry_to_camera_matrix(geometry: XrayGeometry):
         raise TypeError(f"geometry must be a diffpose.XrayGeometry; got "
                         f"{type(geometry).__name__}.")
     frame = np.asarray(geometry.detector_frame(), np.float64)
-    fu, fv = np.asarray(geometry.focal_length_px(), np.float64)
-    u0, v0 = np.asarray(geometry.principal_point_px, np.float64)
     if np.linalg.det(frame) < 0:
         frame = frame * np.array([[1.0], [-1.0], [1.0]])
-        fv = -fv
-    k = np.array([[fu, 0.0, u0], [0.0, fv, v0], [0.0, 0.0, 1.0]])
+    k = camera_matrix(geometry)
     t = -frame @ np.asarray(geometry.source_mm, np.float64)
     return k, frame, t
 

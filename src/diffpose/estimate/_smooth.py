@@ -858,17 +858,19 @@ def _num_probes(num_frames: int) -> int:
 
 
 def _noise_probes(solver, state, usable, real, frame, noise_model):
-    """The smoother's response to the centroid noise, by fixed random draws: per draw `ε`
-    (unit pixel residual noise on every visible marker of a real frame, a share `φ` of its
-    variance correlated from frame to frame as `aᵏ`, `noise_model = (φ, a)` as
-    `_noise_model` fits it to the per-frame residuals), the per-frame least-squares poses'
-    noise `e = F⁻¹ Jᵀε` (frame by frame) and the smoothed track's `x = M Jᵀε` (one banded
-    solve with the factor at the solution, `M` its inverse). On the detector axes, `(K, T, 6)`
-    each: `mean(x²)` is the smoothed poses' noise variance (the exact response of the
-    linearised joint smoother, its coupling of rotations and translations included, which a
-    per-DOF formula misses by up to 2-3x for slowly drifting noise), and `e - x` is what the
-    per-frame-minus-smoothed scatter is when the track has no bias. Fixed key: the same draws
-    in every call (deterministic results, one compiled executable per size bucket)."""
+    """The smoother's response to the centroid noise, by fixed random draws (`_num_probes`).
+    Per draw and measured frame, `g = Jᵀε` for unit whitened pixel noise `ε` is drawn as
+    `C ξ` (`F = JᵀJ = C Cᵀ`, the frame's information on the detector axes; `ξ` standard
+    normal, a share `φ` of its variance correlated from frame to frame as `aᵏ`,
+    `noise_model = (φ, a)` as `_noise_model` fits it to the per-frame residuals). From it the
+    per-frame least-squares poses' noise `e = F⁻¹ g` (frame by frame) and the smoothed
+    track's `x = M g` (one banded solve with the factor at the solution, `M` its inverse).
+    On the detector axes, `(K, T, 6)` each: `mean(x²)` is the smoothed poses' noise variance
+    (the exact response of the linearised joint smoother, its coupling of rotations and
+    translations included, which a per-DOF formula misses by up to 2-3x for slowly drifting
+    noise), and `e - x` is what the per-frame-minus-smoothed scatter is when the track has no
+    bias. Fixed key: the same draws in every call (deterministic results, one compiled
+    executable per size bucket)."""
     jf = state.frames  # (T, m, 6): the frame rows of J (whitened), zeros for hidden markers
     num = jf.shape[0]
     shape = (_num_probes(num), num, 6)

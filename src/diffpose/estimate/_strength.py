@@ -11,12 +11,12 @@ restricted marginal likelihood is
 
 with `R = diag(1/s²)`, `P₁ = Dᵀ diag(1/h̄) D`, `A = R + P₁/q`, `b = R z`. `A` is pentadiagonal,
 so every evaluation is one O(T) banded Cholesky (`lax.scan`); all DOFs and all grid values of
-`q` run in the same scan. The maximiser is found on a log grid and refined by a parabola
-through the best three points (coarse to fine). A DOF that does not move has its likelihood maximised at
-`q → 0`; `q` is floored where the prior is 10⁸ times stiffer than the best-measured frame,
-which already makes that DOF's track a straight line. A DOF with no finite variance at all gets
-the raw scale. (The same criterion as generalised maximum likelihood for smoothing splines,
-Wahba 1985.)
+`q` run in the same scan. The maximiser is found on a log grid (coarse to fine) and refined by
+a parabola through the best three points. A DOF that does not move has its likelihood
+maximised at `q → 0`; `q` is floored where the prior is 10⁸ times stiffer than the
+best-measured frame, which already makes that DOF's track a straight line. A DOF with no
+finite variance at all gets the raw scale. (The same criterion as generalised maximum
+likelihood for smoothing splines, Wahba 1985.)
 """
 
 from __future__ import annotations

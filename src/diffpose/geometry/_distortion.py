@@ -38,6 +38,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._xray import camera_matrix
+
 NEWTON_STEPS = 20
 
 
@@ -347,14 +349,6 @@ class BrownConradyPixels(eqx.Module):
         """Distorted pixels `(…,2)` → ideal pixels (Newton, NaN where no inverse is near)."""
         return self.model.undistort_pixels(pixels, self.focal_px, self.principal_point_px,
                                            steps)
-
-
-def camera_matrix(geometry) -> np.ndarray:
-    """The pinhole `K (3, 3)` of an `XrayGeometry` in pixels: focal lengths `SID / spacing`
-    and the principal point (the foot of the source's perpendicular on the detector)."""
-    f = np.asarray(geometry.focal_length_px(), np.float64)
-    c = np.asarray(geometry.principal_point_px, np.float64)
-    return np.array([[f[0], 0.0, c[0]], [0.0, f[1], c[1]], [0.0, 0.0, 1.0]])
 
 
 def pixel_distortion(distortion, geometry):

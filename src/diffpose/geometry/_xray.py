@@ -203,6 +203,18 @@ class XrayGeometry(eqx.Module):
         return self.sid_mm / self.pixel_spacing_mm
 
 
+def camera_matrix(geometry: XrayGeometry) -> np.ndarray:
+    """OpenCV's pinhole `K (3, 3)` of `geometry` in pixels: focal lengths `SID / spacing`,
+    the principal point (the foot of the source's perpendicular on the detector), top-left
+    pixel centre at (0, 0). A mirrored read-out (`detector_u × detector_v` pointing back to the
+    source) gets `K[1,1] = -SID/dv`, the `K` that goes with a proper camera rotation (see
+    `diffpose.calibrate.geometry_to_camera_matrix`), as OpenCV and MayaCam store it."""
+    f = np.asarray(geometry.focal_length_px(), np.float64)
+    c = np.asarray(geometry.principal_point_px, np.float64)
+    fv = -f[1] if np.linalg.det(np.asarray(geometry.detector_frame(), np.float64)) < 0 else f[1]
+    return np.array([[f[0], 0.0, c[0]], [0.0, fv, c[1]], [0.0, 0.0, 1.0]])
+
+
 def depth_mm(geometry: XrayGeometry, points_world) -> jnp.ndarray:
     """Distance of points `(…,3)` from the source along the detector normal, mm."""
     d = jnp.asarray(points_world) - geometry.source_mm
