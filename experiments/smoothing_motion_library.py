@@ -22,7 +22,8 @@ error (from the spread over trials).
 Targets: in-plane and rotation ratios >= 1.00 on every case, out-of-plane >= 1.5 on chewing
 and >= 3 on the knee, coverage in [0.93, 0.97].
 
-Run: `python experiments/smoothing_motion_library.py [--seeds 4] [--frames 8000] [--sigma 0.15]`.
+Run: `python experiments/smoothing_motion_library.py [--seeds 4] [--frames 8000]
+[--min-trials 16] [--sigma 0.15]`.
 """
 
 from __future__ import annotations
@@ -109,6 +110,11 @@ def main(argv=None):
                     help="trials per case at least (each a new motion and noise)")
     ap.add_argument("--frames", type=int, default=8000,
                     help="and at least this many frames per case (short cases get more trials)")
+    ap.add_argument("--min-trials", type=int, default=16,
+                    help="and at least this many trials per case: one trial of a long case "
+                         "has few independent stretches (the drift and the smoother's "
+                         "errors are correlated over hundreds of frames), so its coverage is "
+                         "far from 0.95 either way and 4 trials cannot estimate it")
     ap.add_argument("--sigma", type=float, default=0.15)
     ap.add_argument("--drift", type=float, default=0.02)
     ap.add_argument("--duration", type=float, default=2.0)
@@ -127,7 +133,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     cov_all, se_all = [], []
     for case in cases:
-        seeds = max(args.seeds, int(np.ceil(args.frames / case.num_frames)))
+        seeds = max(args.seeds, args.min_trials, int(np.ceil(args.frames / case.num_frames)))
         rmse, cover, se = run_case(case, args.sigma, args.drift, seeds, args.duration)
         r = rmse["per-frame"] / rmse["smoothed"]
         b = rmse["per-frame"] / rmse["BW auto"]
