@@ -280,3 +280,39 @@ def test_long_sequence_is_linear_time():
     r = op.mv(x)
     grad = jt({k: r[k] - vec[k] for k in r})
     assert np.abs(grad).max() < 1e-9 * np.abs(jt(vec)).max()
+
+
+def test_unrolled_batched_products_equal_einsum():
+    """`batched_gram` / `batched_transpose_apply` (the unrolled forms the banded solver uses
+    because XLA's CPU backend runs batched small einsums 4-5x slower) are the contractions
+    `tmi,tmj->tij` and `tmi,tm->ti`, for one and for several rows."""
+    rng = np.random.default_rng(3)
+    for rows in (1, 5, 12):
+        a = jnp.asarray(rng.normal(size=(17, rows, 6)))
+        b = jnp.asarray(rng.normal(size=(17, rows, 4)))
+        v = jnp.asarray(rng.normal(size=(17, rows)))
+        np.testing.assert_allclose(_banded.batched_gram(a, b),
+                                   np.einsum("tmi,tmj->tij", a, b), rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(_banded.batched_transpose_apply(a, v),
+                                   np.einsum("tmi,tm->ti", a, v), rtol=1e-13, atol=1e-13)
+
+
+def test_unrolled_spd_inverse_and_solve_match_numpy():
+    """The unrolled Cholesky of the per-frame solver (one factorisation shared by the six
+    columns of the inverse, zeros of the unit vectors skipped) against NumPy, including an
+    ill-conditioned matrix (condition ~1e10, as an out-of-plane direction gives)."""
+    from diffpose.estimate import _camera
+
+    rng = np.random.default_rng(4)
+    q, _ = np.linalg.qr(rng.normal(size=(6, 6)))
+    for spectrum in (np.linspace(1.0, 3.0, 6), np.logspace(0, 10, 6)):
+        a = (q * spectrum) @ q.T
+        a = 0.5 * (a + a.T)
+        lists = [[jnp.asarray(a[i, j]) for j in range(6)] for i in range(6)]
+        inv = np.asarray(_camera.spd_inverse_lists(lists))
+        np.testing.assert_allclose(inv @ a, np.eye(6), atol=1e-6)
+        np.testing.assert_allclose(inv, inv.T, rtol=0, atol=1e-12 * np.abs(inv).max())
+        b = rng.normal(size=6)
+        x = np.asarray(jnp.stack(_camera._cholesky_solve(lists, [jnp.asarray(v) for v in b])))
+        np.testing.assert_allclose(x, np.linalg.solve(a, b), rtol=1e-5,
+                                   atol=1e-12 * np.abs(np.linalg.solve(a, b)).max())

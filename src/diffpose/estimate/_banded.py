@@ -53,16 +53,35 @@ def band_from_jacobian(operator, num_frames, dtype):
     return frames, prior
 
 
+def batched_gram(a, b):
+    """`Σ_m a[t, m, i] b[t, m, j]` → `(T, i, j)`, as `m` broadcast products added one by one.
+
+    XLA's CPU backend runs the same contraction as an einsum (batched small matrix products)
+    4-5× slower: 2.7 vs 0.5 ms for `T` = 10,240, `m` = 12, 6 × 6."""
+    out = a[:, 0, :, None] * b[:, 0, None, :]
+    for m in range(1, a.shape[1]):
+        out = out + a[:, m, :, None] * b[:, m, None, :]
+    return out
+
+
+def batched_transpose_apply(a, v):
+    """`Σ_m a[t, m, i] v[t, m]` → `(T, i)` (the batched `aᵀ v`), unrolled over `m` for the
+    same reason as `batched_gram`."""
+    out = a[:, 0, :] * v[:, 0, None]
+    for m in range(1, a.shape[1]):
+        out = out + a[:, m, :] * v[:, m, None]
+    return out
+
+
 def _normal_band(frames, prior, num_frames):
     """`JᵀJ` band: `B0 (T,6,6)` diagonal, `B1 (T,6,6)` = A[t,t+1], `B2 (T,6,6)` = A[t,t+2]."""
-    b0 = jnp.einsum("tmi,tmj->tij", frames, frames)
+    b0 = batched_gram(frames, frames)
     b1 = jnp.zeros_like(b0)
     b2 = jnp.zeros_like(b0)
     for a in range(3):
-        b0 = b0.at[a:num_frames - 2 + a].add(jnp.einsum("kri,krj->kij", prior[:, a],
-                                                        prior[:, a]))
+        b0 = b0.at[a:num_frames - 2 + a].add(batched_gram(prior[:, a], prior[:, a]))
         for b in range(a + 1, 3):
-            blk = jnp.einsum("kri,krj->kij", prior[:, a], prior[:, b])
+            blk = batched_gram(prior[:, a], prior[:, b])
             if b - a == 1:
                 b1 = b1.at[a:num_frames - 2 + a].add(blk)
             else:
@@ -209,10 +228,10 @@ class BandedSequenceSolver(lx.AbstractLinearSolver):
         del options
         t = self.num_frames
         if state.frames is not None:
-            rhs = jnp.einsum("tmi,tm->ti", state.frames, vector["frames"])
+            rhs = batched_transpose_apply(state.frames, vector["frames"])
             for j in range(3):
-                rhs = rhs.at[j:t - 2 + j].add(jnp.einsum("kri,kr->ki", state.prior[:, j],
-                                                         vector["prior"]))
+                rhs = rhs.at[j:t - 2 + j].add(batched_transpose_apply(state.prior[:, j],
+                                                                      vector["prior"]))
         else:
             rhs = vector
         x = self.solve_normal(state, rhs)

@@ -120,34 +120,66 @@ def linearise(pose: Pose, markers, pixels, weights, cam: Camera) -> Linearisatio
     return Linearisation(ru, rv, rows(gu), rows(gv), front)
 
 
-def _cholesky_solve(a, b):
-    """Solve `a x = b` for SPD `a` given as nested lists (unrolled, no LAPACK call)."""
-    n = len(b)
-    tiny = jnp.finfo(jnp.result_type(b[0])).tiny
+def _cholesky_factor(a):
+    """Lower Cholesky factor of an SPD matrix given as nested lists (unrolled, no LAPACK
+    call), with the reciprocals of its diagonal. Pivots are clamped at the dtype's `tiny`."""
+    n = len(a)
+    tiny = jnp.finfo(jnp.result_type(a[0][0])).tiny
     low = [[None] * n for _ in range(n)]
+    inv = [None] * n
     for j in range(n):
         s = a[j][j] - sum((low[j][k] * low[j][k] for k in range(j)), start=0.0)
         low[j][j] = jnp.sqrt(jnp.maximum(s, tiny))
-        inv = 1.0 / low[j][j]
+        inv[j] = 1.0 / low[j][j]
         for i in range(j + 1, n):
             low[i][j] = (a[i][j] - sum((low[i][k] * low[j][k] for k in range(j)), start=0.0)) \
-                * inv
+                * inv[j]
+    return low, inv
+
+
+def _is_zero(x):
+    return isinstance(x, float) and x == 0.0
+
+
+def _terms(pairs):
+    """`Σ a b` over the pairs whose factors are not the Python literal 0.0 (symbolic zeros of
+    a unit right-hand side: fewer traced operations, the same values)."""
+    total = 0.0
+    for a, b in pairs:
+        if not (_is_zero(a) or _is_zero(b)):
+            total = total + a * b
+    return total
+
+
+def _cholesky_substitute(factor, b):
+    """Solve `L Lᵀ x = b` from `_cholesky_factor`'s output; `b` a list whose entries may be
+    the Python literal 0.0."""
+    low, inv = factor
+    n = len(b)
     y = [None] * n
     for i in range(n):
-        y[i] = (b[i] - sum((low[i][k] * y[k] for k in range(i)), start=0.0)) / low[i][i]
+        r = b[i] - _terms((low[i][k], y[k]) for k in range(i))
+        y[i] = 0.0 if _is_zero(r) else r * inv[i]
     x = [None] * n
     for i in reversed(range(n)):
-        x[i] = (y[i] - sum((low[k][i] * x[k] for k in range(i + 1, n)), start=0.0)) / low[i][i]
+        x[i] = (y[i] - _terms((low[k][i], x[k]) for k in range(i + 1, n))) * inv[i]
     return x
 
 
+def _cholesky_solve(a, b):
+    """Solve `a x = b` for SPD `a` given as nested lists (unrolled, no LAPACK call)."""
+    return _cholesky_substitute(_cholesky_factor(a), b)
+
+
 def spd_inverse_lists(a):
-    """Inverse `(n,n)` of an SPD matrix given as nested lists."""
+    """Inverse `(n,n)` of an SPD matrix given as nested lists: one factorisation, `n`
+    substitutions with the unit vectors' zeros skipped."""
     n = len(a)
+    factor = _cholesky_factor(a)
     cols = []
     for i in range(n):
         e = [1.0 if k == i else 0.0 for k in range(n)]
-        cols.append(jnp.stack(_cholesky_solve(a, e)))
+        cols.append(jnp.stack(_cholesky_substitute(factor, e)))
     inv = jnp.stack(cols, axis=-1)
     return 0.5 * (inv + inv.T)
 

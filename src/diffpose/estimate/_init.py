@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from ..geometry import Pose
 from ..geometry import _so3
-from ._camera import Camera, _cholesky_solve, usum
+from ._camera import Camera, _cholesky_factor, _cholesky_substitute, usum
 
 
 def body_axes(markers):
@@ -87,7 +87,8 @@ def sop_hypotheses(markers, pixels, weights, cam: Camera, axes):
     gram = [[gram[a][b] + (ridge if a == b else 0.0) for b in range(3)] for a in range(3)]
     rx = [usum(weights * e[a] * (xn - xm)) for a in range(3)]
     ry = [usum(weights * e[a] * (yn - ym)) for a in range(3)]
-    cx, cy = _cholesky_solve(gram, rx), _cholesky_solve(gram, ry)
+    factor = _cholesky_factor(gram)
+    cx, cy = _cholesky_substitute(factor, rx), _cholesky_substitute(factor, ry)
     # B = [[cx0, cx1], [cy0, cy1]]; B Bᵀ:
     b00 = cx[0] ** 2 + cx[1] ** 2
     b01 = cx[0] * cy[0] + cx[1] * cy[1]

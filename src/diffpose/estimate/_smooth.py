@@ -30,7 +30,8 @@ import optimistix as optx
 
 from ..geometry import Pose, RigidBody, XrayGeometry
 from ..geometry import _so3
-from ._banded import BandedSequenceSolver, band_from_jacobian, factor_least_squares
+from ._banded import (BandedSequenceSolver, band_from_jacobian, batched_gram,
+                      factor_least_squares)
 from ._camera import Camera, linearise
 from ._fit import PoseFit, to_detector_frame
 from ._solve import _chi2_quantile, _left_jacobian_apply, padded_length, solve_sequence
@@ -878,7 +879,7 @@ def _noise_probes(solver, state, usable, real, frame, noise_model):
     # the translation), so that the draws, and with them the reported covariances, do not
     # depend on the orientation of the world frame
     big = _detector_block(frame)
-    info = jnp.einsum("ij,tjk,lk->til", big, jnp.einsum("tmi,tmj->tij", jf, jf), big)
+    info = jnp.einsum("ij,tjk,lk->til", big, batched_gram(jf, jf), big)
     measured = usable & real
     chol = jnp.linalg.cholesky(jnp.where(measured[:, None, None], info,
                                          jnp.eye(6, dtype=jf.dtype)))
