@@ -33,7 +33,7 @@ from ..geometry import _so3
 from ._banded import (BandedSequenceSolver, band_from_jacobian, batched_gram,
                       factor_least_squares)
 from ._camera import Camera, linearise
-from ._fit import PoseFit, to_detector_frame
+from ._fit import PoseFit
 from ._solve import _chi2_quantile, _left_jacobian_apply, padded_length, solve_sequence
 from ._status import Status
 from ._strength import select_strength
