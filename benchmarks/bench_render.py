@@ -29,7 +29,7 @@ from diffpose.simulate import knee_flexion_sequence
 try:  # public names once the package re-exports them
     from diffpose.simulate import ImagingParams, Renderer
 except ImportError:  # pragma: no cover - until simulate/__init__.py exports them
-    from diffpose.simulate._radiograph import ImagingParams, Renderer
+    from diffpose.simulate import ImagingParams, Renderer
 
 
 def per_frame_ms(fn, frames: int, repeats: int) -> float:

@@ -25,8 +25,8 @@ import time
 import numpy as np
 
 import diffpose as dp
-from diffpose.simulate._cine import simulate_knee_cine
-from diffpose.simulate._radiograph import ImagingParams
+from diffpose.simulate import simulate_knee_cine
+from diffpose.simulate import ImagingParams
 
 
 def public_api_loop(frames, seq, clicks):

@@ -39,12 +39,8 @@ import numpy as np
 
 import diffpose as dp
 
-try:  # public names once the lead re-exports them
-    from diffpose import monte_carlo_calibration, propagate_calibration, propagate_relative
-except ImportError:  # pragma: no cover
-    from diffpose.analysis._propagation import (monte_carlo_calibration, propagate_calibration,
-                                                propagate_relative)
-from diffpose.analysis._propagation import draw_geometries
+from diffpose import monte_carlo_calibration, propagate_calibration, propagate_relative
+from diffpose.analysis import draw_geometries
 
 WORLD = ("rot_u", "rot_v", "rot_out", "t_u", "t_v", "t_out")
 JOINT = ("flexion", "ab/ad", "int/ext", "t_x (ML, out)", "t_y (AP)", "t_z (PD)")

@@ -30,11 +30,7 @@ import numpy as np
 
 import diffpose as dp
 
-try:  # the public names, once diffpose.analysis re-exports them
-    from diffpose.analysis import bead_subsets, error_budget, monte_carlo_sd, plot_error_budget
-except ImportError:  # pragma: no cover - until then
-    from diffpose.analysis._budget import (bead_subsets, error_budget, monte_carlo_sd,
-                                           plot_error_budget)
+from diffpose.analysis import bead_subsets, error_budget, monte_carlo_sd, plot_error_budget
 
 DOFS = ("rot_u", "rot_v", "rot_out", "t_u", "t_v", "t_out")
 

@@ -27,17 +27,8 @@ import time
 import cv2
 import numpy as np
 
-try:  # public names once exported by the package
-    from diffpose import BrownConrady, IntensifierDistortion, refine_calibration
-    from diffpose.calibrate import fit_intensifier_distortion, undistort_image, undistortion_maps
-except ImportError:  # pragma: no cover - before the re-exports exist
-    from diffpose.calibrate._intensifier import (
-        fit_intensifier_distortion,
-        undistort_image,
-        undistortion_maps,
-    )
-    from diffpose.calibrate._multiview import refine_calibration
-    from diffpose.geometry._distortion import BrownConrady, IntensifierDistortion
+from diffpose import BrownConrady, IntensifierDistortion, refine_calibration
+from diffpose.calibrate import fit_intensifier_distortion, undistort_image, undistortion_maps
 
 CAMERAS = {
     "640x480": (np.array([[800.0, 0, 322.0], [0, 805.0, 236.0], [0, 0, 1]]), (480, 640)),

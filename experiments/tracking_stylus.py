@@ -19,8 +19,8 @@ import time
 import numpy as np
 
 import diffpose as dp
-from diffpose.simulate._cine import simulate_stylus_cine, stylus_sequence
-from diffpose.simulate._radiograph import ImagingParams
+from diffpose.simulate import simulate_stylus_cine, stylus_sequence
+from diffpose.simulate import ImagingParams
 
 
 def run(seed: int, targets: int, dose: float, median_px: int):

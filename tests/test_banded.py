@@ -15,7 +15,7 @@ import pytest
 import diffpose as dp
 from diffpose.estimate import _banded
 from diffpose.estimate import _smooth
-from diffpose.estimate._camera import Camera
+from diffpose.estimate import Camera
 
 F64 = jnp.float64
 

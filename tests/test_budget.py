@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import diffpose as dp
-from diffpose.analysis._budget import (
+from diffpose.analysis import (
     DOF_NAMES,
     ErrorBudget,
     at_depth,

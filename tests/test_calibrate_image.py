@@ -7,9 +7,9 @@ import pytest
 
 import diffpose as dp
 from diffpose import cli
-from diffpose.simulate._cine import simulate_cage_image
-from diffpose.simulate._phantoms import calibration_cage_phantom
-from diffpose.simulate._radiograph import ImagingParams
+from diffpose.simulate import simulate_cage_image
+from diffpose.simulate import calibration_cage_phantom
+from diffpose.simulate import ImagingParams
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from diffpose.calibrate import (
     geometry_to_dlt,
     load_calibration,
 )
-from diffpose.calibrate._mayacam import read_mayacam
+from diffpose.calibrate import read_mayacam
 
 SHAPE = (768, 1024)
 

@@ -7,10 +7,10 @@ import pytest
 
 import diffpose as dp
 from diffpose import cli
-from diffpose.io._tables import (read_body_csv, read_initial_csv, write_body_csv,
+from diffpose.io import (read_body_csv, read_initial_csv, write_body_csv,
                                  write_initial_csv)
-from diffpose.simulate._cine import simulate_knee_cine
-from diffpose.simulate._radiograph import ImagingParams
+from diffpose.simulate import simulate_knee_cine
+from diffpose.simulate import ImagingParams
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,7 @@ import pytest
 
 import diffpose as dp
 from diffpose.images import DetectionParams, detect_blobs, detect_markers, log_kernel
-from diffpose.simulate._radiograph import ImagingParams, render_frames
+from diffpose.simulate import ImagingParams, render_frames
 
 
 def _matlab_log(size, sigma):

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from diffpose.geometry._distortion import BrownConrady, IntensifierDistortion
+from diffpose.geometry import BrownConrady, IntensifierDistortion
 
 K = np.array([[800.0, 0.0, 319.5], [0.0, 790.0, 239.5], [0.0, 0.0, 1.0]])
 F, C = K.diagonal()[:2], K[:2, 2]

@@ -5,7 +5,7 @@ import pytest
 
 import diffpose as dp
 from conftest import random_frames
-from diffpose.estimate._information import check_linearisation
+from diffpose.estimate import check_linearisation
 
 N = 4000  # SE of a variance ratio ≈ sqrt(2/N) = 0.022; SE of a 95% coverage ≈ 0.0034
 COVERAGE_RANGE = (0.935, 0.965)  # the target: ±0.015 = 4.4 SE

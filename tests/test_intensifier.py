@@ -5,14 +5,14 @@ import time
 import numpy as np
 import pytest
 
-from diffpose.calibrate._intensifier import (
+from diffpose.calibrate import (
     assign_grid_indices,
     fit_intensifier_distortion,
     undistort_image,
     undistort_points,
     undistortion_maps,
 )
-from diffpose.geometry._distortion import BrownConrady, IntensifierDistortion
+from diffpose.geometry import BrownConrady, IntensifierDistortion
 
 TRUE = IntensifierDistortion([510.0, 490.0], 500.0, [0.06, 0.01], [0.03, -0.01])
 

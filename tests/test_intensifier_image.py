@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import diffpose as dp
-from diffpose.simulate._cine import simulate_grid_image
+from diffpose.simulate import simulate_grid_image
 
 
 def test_fit_intensifier_from_grid_image():

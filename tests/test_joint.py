@@ -16,7 +16,7 @@ import pytest
 
 import diffpose as dp
 from diffpose.calibrate import GeometryPrior, JointFit, _joint, refine_jointly
-from diffpose.calibrate._refine import BASE_NAMES, Reference, geometry_from_theta
+from diffpose.calibrate import BASE_NAMES, Reference, geometry_from_theta
 
 T = 500
 SIGMA = 0.1

@@ -5,7 +5,7 @@ import pytest
 
 import diffpose as dp
 from diffpose.calibrate import geometry_to_dlt
-from diffpose.calibrate._mayacam import (
+from diffpose.calibrate import (
     geometry_from_camera_matrix,
     geometry_to_camera_matrix,
     read_mayacam,

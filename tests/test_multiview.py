@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 import diffpose as dp
-from diffpose.calibrate._multiview import refine_calibration
-from diffpose.geometry._distortion import BrownConrady, IntensifierDistortion
+from diffpose.calibrate import refine_calibration
+from diffpose.geometry import BrownConrady, IntensifierDistortion
 
 SHAPE = (480, 640)
 K_TRUE = np.array([[800.0, 0.0, 322.0], [0.0, 805.0, 236.0], [0.0, 0.0, 1.0]])

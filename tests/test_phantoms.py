@@ -8,13 +8,13 @@ import pytest
 import diffpose as dp
 from diffpose.calibrate import CalibrationCage
 from diffpose.simulate import knee_flexion_sequence
-from diffpose.simulate._cine import (SimulatedCine, knee_occluder, simulate_cage_image,
+from diffpose.simulate import (SimulatedCine, knee_occluder, simulate_cage_image,
                                      simulate_grid_image, simulate_knee_cine,
                                      simulate_stylus_cine, stylus_sequence)
-from diffpose.simulate._phantoms import (STYLUS_BALL_RADIUS_MM, cage_scene, cage_view_geometry,
+from diffpose.simulate import (STYLUS_BALL_RADIUS_MM, cage_scene, cage_view_geometry,
                                          calibration_cage_phantom, grid_phantom, skull_phantom,
                                          stylus_phantom)
-from diffpose.simulate._radiograph import ImagingParams, Renderer
+from diffpose.simulate import ImagingParams, Renderer
 
 
 def test_stylus_phantom_layout():

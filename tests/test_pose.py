@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 import diffpose as dp
-from diffpose.geometry import _so3
+from diffpose.geometry import so3 as _so3
 
 rotvecs = st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3).map(np.array)
 vecs = st.lists(st.floats(-500.0, 500.0), min_size=3, max_size=3).map(np.array)

@@ -12,7 +12,7 @@ import pytest  # noqa: E402
 
 import diffpose as dp  # noqa: E402
 from diffpose.analysis._corner import DETECTOR_LABELS, corner_plot  # noqa: E402
-from diffpose.analysis._posterior import (  # noqa: E402
+from diffpose.analysis import (  # noqa: E402
     PosePrior,
     Posterior,
     ShortChainWarning,
@@ -292,7 +292,7 @@ def test_cached_log_prob_evaluates_each_frame(scene):
     import jax.numpy as jnp
 
     from diffpose.analysis._logprob import _LogProb, _Model
-    from diffpose.calibrate._refine import Reference
+    from diffpose.calibrate import Reference
 
     body, geometry, truth, pixels = scene
     models = []

@@ -9,7 +9,7 @@ import pytest
 import diffpose as dp
 from diffpose.simulate import knee_flexion_sequence
 from diffpose.simulate._distortion import IntensifierDistortion
-from diffpose.simulate._radiograph import (BeadTruth, ImagingParams, Renderer, SceneBody,
+from diffpose.simulate import (BeadTruth, ImagingParams, Renderer, SceneBody,
                                            render_frames)
 
 GEOM = dp.XrayGeometry.from_sid(1100.0, 0.2, (200, 240))
@@ -367,7 +367,7 @@ def test_low_counts_follow_poisson_skew():
 
 def test_anatomy_moves_with_its_body():
     # A body translating in-plane by 4 px per frame carries its bone capsule with it.
-    from diffpose.simulate._anatomy import Capsule
+    from diffpose.simulate import Capsule
     geom = dp.XrayGeometry.from_sid(1100.0, 0.2, (160, 200))
     step_mm = 4 * 0.2 * 750 / 1100
     t = np.stack([np.arange(3) * step_mm, np.zeros(3), np.full(3, 750.0)], -1)

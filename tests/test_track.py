@@ -6,7 +6,7 @@ import pytest
 
 import diffpose as dp
 from diffpose.images import TrackingParams, TrackStatus, track
-from diffpose.simulate._radiograph import ImagingParams, render_frames
+from diffpose.simulate import ImagingParams, render_frames
 
 
 @pytest.fixture(scope="module")

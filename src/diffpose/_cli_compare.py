@@ -34,7 +34,7 @@ import os
 
 import numpy as np
 
-from .io._tables import rows as _rows
+from .io import csv_rows as _rows
 
 FORMATS = ("auto", "diffpose", "xmalab", "tra")
 UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}

@@ -23,9 +23,9 @@ import math
 import os
 import sys
 
-from .io._tables import number as _finite
-from .io._tables import read_markers_csv
-from .io._tables import rows as _rows
+from .io import csv_number as _finite
+from .io import csv_rows as _rows
+from .io import read_markers_csv
 
 KNEE_SID_MM = 1100.0
 KNEE_PIXEL_MM = 0.2
@@ -107,7 +107,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def read_body_csv(path):
     """`(n, 3)` bead positions (mm) from a CSV with x,y,z per row; the header is optional
-    (the format of `diffpose.io._tables.read_markers_csv`; any layout, even a degenerate
+    (the format of `diffpose.io.read_markers_csv`; any layout, even a degenerate
     start, is accepted here: `design_markers` checks it)."""
     return read_markers_csv(path)[0]
 
@@ -229,7 +229,7 @@ def _write_csv(path, header, rows):
 def _design(args) -> int:
     import numpy as np
 
-    from .analysis._design import design_markers, plot_design, verify_design
+    from .analysis import design_markers, plot_design, verify_design
 
     lo, hi = _box(args.box)
     geometry = _geometry(args)

@@ -133,7 +133,7 @@ def load_camera(calibration, *, units: str = "mm", image_size=None, pixel_spacin
 
     `pixel_spacing_mm`: a MayaCam or DLT file fixes only the focal length in pixels; without a
     spacing a virtual detector with 1 mm pixels is used (poses are exact either way)."""
-    from .io._units import unit_scale_mm
+    from ._units import unit_scale_mm
 
     scale = unit_scale_mm(units)
     if isinstance(calibration, XrayGeometry):
@@ -162,7 +162,7 @@ def load_camera(calibration, *, units: str = "mm", image_size=None, pixel_spacin
             return geometry, {"camera_matrix": np.asarray(parts["camera_matrix"]),
                               "coefficients": np.asarray(dist, np.float64)}
         return geometry, None
-    from .io._cells import read_rows
+    from .io import read_csv_rows as read_rows
 
     _, rows = read_rows(path)
     if len(rows) == 11:
@@ -299,7 +299,8 @@ def _isnum(text) -> bool:
 
 
 def _diffpose_body(path, name):
-    from .io._tables import read_body_csv, rows
+    from .io import csv_rows as rows
+    from .io import read_body_csv
 
     body = read_body_csv(path, name=name)
     table = rows(path)
@@ -617,7 +618,7 @@ def solve_points(points, bodies: Mapping, calibration, *, camera: int = 1, units
     not among the bodies, the output folder.
     """
     from .estimate import solve_sequence, solve_smoothed
-    from .io._units import unit_scale_mm
+    from ._units import unit_scale_mm
     from .pipeline import CARDAN_SEQUENCES, joint_kinematics, resolve_pair
 
     unit_scale_mm(units)

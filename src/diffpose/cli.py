@@ -368,7 +368,7 @@ def _run_calibrate(args) -> int:
     import numpy as np
 
     from .calibrate import CalibrationCage, calibrate_cage, geometry_to_dlt, save_calibration
-    from .calibrate._mayacam import write_mayacam
+    from .calibrate import write_mayacam
 
     spacing = args.pixel_spacing
     if spacing is not None and len(spacing) > 2:

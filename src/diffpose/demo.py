@@ -199,10 +199,9 @@ def run_demo(out_dir="diffpose_demo", *, cycles: float = 3, fps: float = 30.0, s
 
     from .calibrate import save_calibration
     from .io import write_dicom
-    from .io._tables import write_body_csv, write_initial_csv
+    from .io import write_body_csv, write_initial_csv
     from .pipeline import run_track
-    from .simulate._cine import simulate_knee_cine
-    from .simulate._radiograph import ImagingParams
+    from .simulate import ImagingParams, simulate_knee_cine
 
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)

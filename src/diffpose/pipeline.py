@@ -3,7 +3,7 @@
 `track_to_outputs` writes what `diffpose track` and `diffpose demo` produce from a `Track`:
 
 - `poses.csv`: per frame and body, the statuses, the pose and its out-of-plane SD
-  (`diffpose.io._tables.write_track_csv`);
+  (`diffpose.io.write_track_csv`);
 - `kinematics.csv` and `kinematics.png`: the moving body relative to the reference body
   (`relative_pose`, Cardan angles in degrees and translation in mm);
 - `overlays/frame_XXXXX.png`: a few frames with the detected beads (green), the beads that
@@ -30,7 +30,7 @@ from .images import DetectionParams, Track, TrackingParams, TrackStatus, track
 from ._outputs import PLOT_LOCK, RunFolder, atomic_file, atomic_path, check_out_dir, inputs_record
 from ._solve_points import PointsSolution as PointsSolution
 from ._solve_points import solve_points as solve_points
-from .io._tables import read_body_csv, read_initial_csv, write_track_csv
+from .io import read_body_csv, read_initial_csv, write_track_csv
 
 __all__ = ["joint_kinematics", "track_to_outputs", "run_track", "write_overlay", "solve_points",
            "PointsSolution",

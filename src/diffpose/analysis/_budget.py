@@ -25,11 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..estimate._camera import MIN_DEPTH_MM, Camera
-from ..estimate._fit import DETECTOR_DOF_NAMES
-from ..estimate._validate import check_positive_scalar
+from ..estimate import DETECTOR_DOF_NAMES, MIN_DEPTH_MM, Camera, check_positive_scalar
 from ..geometry import Pose, RigidBody, XrayGeometry, depth_mm
-from ..geometry._so3 import matrix_from_quat, quat_from_rotvec, quat_multiply, skew
+from ..geometry.so3 import matrix_from_quat, quat_from_rotvec, quat_multiply, skew
 
 DOF_NAMES = DETECTOR_DOF_NAMES
 """`("rot_u", "rot_v", "rot_out", "t_u", "t_v", "t_out")`: the order of every SD vector here."""

@@ -27,9 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..estimate._validate import check_positive_scalar
-from ..geometry import CoplanarMarkersWarning, Pose, RigidBody, XrayGeometry, project
-from ..geometry._xray import depth_mm
+from ..estimate import check_positive_scalar
+from ..geometry import CoplanarMarkersWarning, Pose, RigidBody, XrayGeometry, depth_mm, project
 from ._budget import MonteCarloSD, _check_common, monte_carlo_sd, out_of_plane_sd
 
 OBJECTIVES = ("mean", "worst")

@@ -10,8 +10,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..calibrate._refine import BASE_NAMES, Reference
-from ..estimate._camera import rotation_entries, usum
+from ..calibrate import BASE_NAMES, Reference
+from ..estimate import rotation_entries, usum
 from ..geometry import Pose
 
 MIN_DEPTH_MM = 1e-3

@@ -40,9 +40,8 @@ import emcee
 import jax.numpy as jnp
 import numpy as np
 
-from ..calibrate._refine import BASE_NAMES, Reference
-from ..estimate import PoseFit, Status, solve_pose, to_detector_frame
-from ..estimate._validate import check_positive_scalar
+from ..calibrate import BASE_NAMES, Reference
+from ..estimate import PoseFit, Status, check_positive_scalar, solve_pose, to_detector_frame
 from ..geometry import Pose, RigidBody, XrayGeometry
 from ._logprob import _laplace_information, _LogProb, _Model, _world_jacobian, _world_tangents
 from ._moves import LaplaceMove as LaplaceMove

@@ -125,7 +125,7 @@ class Posterior(eqx.Module):
 
     def std_detector(self, geometry: XrayGeometry) -> dict[str, float]:
         """Posterior SDs on the detector axes (rad, mm), keyed like `PoseFit.std_detector`."""
-        from ..estimate._fit import DETECTOR_DOF_NAMES
+        from ..estimate import DETECTOR_DOF_NAMES
 
         sd = np.sqrt(np.diag(self.covariance_detector(geometry)))
         return {n: float(sd[i]) for i, n in enumerate(DETECTOR_DOF_NAMES)}

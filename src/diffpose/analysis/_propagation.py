@@ -37,12 +37,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..calibrate._joint import GROUPS
-from ..calibrate._refine import BASE_NAMES, Reference, geometry_from_theta, project_theta
-from ..estimate import solve_sequence, to_detector_frame
-from ..estimate._fit import DETECTOR_DOF_NAMES
-from ..estimate._residuals import visibility
-from ..estimate._validate import check_positive_scalar
+from ..calibrate import GROUPS, BASE_NAMES, Reference, geometry_from_theta, project_theta
+from ..estimate import (DETECTOR_DOF_NAMES, check_positive_scalar, solve_sequence,
+                        to_detector_frame, visibility)
 from ..geometry import Pose, RigidBody, XrayGeometry
 from ._kinematics import cardan_angles, relative_pose
 

@@ -40,3 +40,13 @@ from ._multiview import MultiViewCalibration as MultiViewCalibration
 from ._multiview import refine_calibration as refine_calibration
 from ._from_image import ImageCalibration as ImageCalibration
 from ._from_image import calibrate_from_image as calibrate_from_image
+
+# Used by `analysis` (calibration propagation and posteriors over the geometry): the
+# geometry's parameter vector θ about a reference, and the parameter groups of the joint
+# refinement. Not part of the user-facing API (plain imports, so that the API reference
+# leaves them out).
+from ._joint import GROUPS
+from ._refine import BASE_NAMES
+from ._refine import Reference
+from ._refine import geometry_from_theta
+from ._refine import project_theta

@@ -27,7 +27,7 @@ import numpy as np
 import optimistix as optx
 from scipy.spatial import cKDTree
 
-from ..geometry._distortion import IntensifierDistortion
+from ..geometry import IntensifierDistortion
 from ._linear import apply_homography, homography
 
 MAD_TO_SIGMA = 1.4826

@@ -49,11 +49,10 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from ..estimate import PoseFit, Status, solve_sequence
-from ..estimate._camera import BEHIND_PENALTY_PX, MIN_DEPTH_MM
-from ..estimate._solve import _chi2_quantile, padded_length
-from ..estimate._validate import check_inputs, check_positive_scalar
-from ..geometry import Pose, RigidBody, XrayGeometry, _so3
+from ..estimate import (BEHIND_PENALTY_PX, MIN_DEPTH_MM, PoseFit, Status, check_inputs,
+                        check_positive_scalar, chi2_quantile, padded_length, solve_sequence)
+from ..geometry import Pose, RigidBody, XrayGeometry
+from ..geometry import so3 as _so3
 from ._refine import BASE_NAMES, Reference, geometry_from_theta, unpack
 
 GROUPS = {"source": (0, 1, 2), "rotation": (3, 4, 5), "principal_point": (6, 7), "sid": (8,)}
@@ -427,7 +426,7 @@ class JointFit(eqx.Module):
         if conflict is None:
             return None
         stat, dof = conflict
-        return dof == 0 or stat <= float(_chi2_quantile(jnp.asarray(float(dof)), z=3.090232))
+        return dof == 0 or stat <= float(chi2_quantile(jnp.asarray(float(dof)), z=3.090232))
 
     @property
     def posterior_finite(self) -> bool:
@@ -686,7 +685,7 @@ def _assemble(geometry, refined, init, used, visible, res, cov_theta, cov_pose, 
     prior_chi2 = 0.0 if prior_term is None else float(np.sum(np.asarray(res["prior"]) ** 2))
     converged = bool(ok)
     dof = 2.0 * nvis - 6.0
-    high = (dof > 0) & (cost > sigma**2 * np.asarray(_chi2_quantile(jnp.asarray(dof))))
+    high = (dof > 0) & (cost > sigma**2 * np.asarray(chi2_quantile(jnp.asarray(dof))))
     status = np.where(high, Status.HIGH_RESIDUAL, Status.OK)
     if not converged:
         status = np.full(num, Status.NOT_CONVERGED)

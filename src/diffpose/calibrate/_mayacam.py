@@ -315,7 +315,7 @@ def read_mayacam(path, pixel_spacing_mm=None, *, units: str = "mm",
     [`geometry_from_camera_matrix`][diffpose.calibrate.geometry_from_camera_matrix] for the
     conversion.
     """
-    from ..io._units import unit_scale_mm
+    from .._units import unit_scale_mm
     from ._mayacam1 import read_mayacam1_parts
 
     scale = unit_scale_mm(units)
@@ -381,7 +381,7 @@ def write_mayacam(path, geometry: XrayGeometry, *, units: str = "mm", distortion
     written with a negative `fy`, which tools assuming positive focal lengths may reject.
     """
     from .._outputs import atomic_file
-    from ..io._units import unit_scale_mm
+    from .._units import unit_scale_mm
 
     scale = unit_scale_mm(units)
     if isinstance(distortion, BrownConradyPixels):

@@ -33,7 +33,7 @@ import numpy as np
 import optimistix as optx
 
 from ..geometry import Pose, XrayGeometry
-from ..geometry._distortion import BrownConrady, IntensifierDistortion
+from ..geometry import BrownConrady, IntensifierDistortion
 from ._linear import geometry_from_parts
 from ._zhang import (
     extrinsics_from_homography,

@@ -29,7 +29,7 @@ import numpy as np
 import optimistix as optx
 
 from ..geometry import XrayGeometry
-from ..geometry._so3 import matrix_from_rotvec
+from ..geometry.so3 import matrix_from_rotvec
 
 BASE_NAMES = ("source_x_mm", "source_y_mm", "source_z_mm", "rotation_x_rad", "rotation_y_rad",
               "rotation_z_rad", "principal_point_u_px", "principal_point_v_px", "sid_mm")

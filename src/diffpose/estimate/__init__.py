@@ -12,3 +12,20 @@ from ._solve import solve_sequence as solve_sequence
 from ._smooth import solve_smoothed as solve_smoothed
 from ._status import Status as Status
 from ._status import status_messages as status_messages
+
+# Used by the other packages (calibrate, analysis, images): the projection kernel with its
+# analytic Jacobian, the safeguarded Gauss-Newton step, argument checks and the chi-square
+# test. Not part of the user-facing API (plain imports, so that the API reference leaves them out; not re-exported by `diffpose`).
+from ._camera import BEHIND_PENALTY_PX
+from ._camera import MIN_DEPTH_MM
+from ._camera import Camera
+from ._camera import gauss_newton
+from ._camera import linearise
+from ._camera import rotation_entries
+from ._camera import usum
+from ._fit import DETECTOR_DOF_NAMES
+from ._residuals import visibility
+from ._solve import chi2_quantile
+from ._solve import padded_length
+from ._validate import check_inputs
+from ._validate import check_positive_scalar

@@ -21,7 +21,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from ..geometry import Pose
-from ..geometry import _so3
+from ..geometry import so3 as _so3
 from ._camera import Camera, _cholesky_factor, _cholesky_substitute, usum
 
 

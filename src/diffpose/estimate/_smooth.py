@@ -29,12 +29,12 @@ import numpy as np
 import optimistix as optx
 
 from ..geometry import Pose, RigidBody, XrayGeometry
-from ..geometry import _so3
+from ..geometry import so3 as _so3
 from ._banded import (BandedSequenceSolver, band_from_jacobian, batched_gram,
                       factor_least_squares)
 from ._camera import Camera, linearise
 from ._fit import PoseFit
-from ._solve import _chi2_quantile, _left_jacobian_apply, padded_length, solve_sequence
+from ._solve import chi2_quantile, _left_jacobian_apply, padded_length, solve_sequence
 from ._status import Status
 from ._strength import select_strength
 from ._validate import as_float_array
@@ -756,7 +756,7 @@ def _finish(fit: PoseFit, centroid, sigma, h_unit) -> PoseFit:
     dof = 2.0 * fit.num_visible.astype(fit.cost.dtype)
     # the smoothed pose is not the per-frame optimum, so a frame's residual has between
     # 2n - 6 and 2n degrees of freedom: test against 2n (no false alarms from the prior)
-    high = (status == Status.OK) & (dof > 0) & (fit.cost > sigma**2 * _chi2_quantile(dof))
+    high = (status == Status.OK) & (dof > 0) & (fit.cost > sigma**2 * chi2_quantile(dof))
     status = jnp.where(high, Status.HIGH_RESIDUAL, status).astype(jnp.int32)
     return eqx.tree_at(lambda f: (f.pose, f.covariance, f.status, f.smoothing), fit,
                        (pose, cov, status, fit.smoothing / h_unit**3))

@@ -45,7 +45,7 @@ def default_solver(dtype=jnp.float64):
     return optx.GaussNewton(rtol=tol, atol=tol, linear_solver=lx.Normal(lx.Cholesky()))
 
 
-def _chi2_quantile(dof, z=4.264891):
+def chi2_quantile(dof, z=4.264891):
     """Wilson–Hilferty approximation of the χ² quantile (z = 4.26: upper 1e-5)."""
     k = jnp.maximum(dof, 1.0)
     return k * (1.0 - 2.0 / (9.0 * k) + z * jnp.sqrt(2.0 / (9.0 * k))) ** 3
@@ -229,7 +229,7 @@ def _solve_batch_all(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
         med_k = jnp.nanmedian(jnp.where(solved & (dof > 0), dof, jnp.nan))
         wh = (1.0 - 2.0 / (9.0 * med_k)) ** 3
         s2_0 = jnp.nanmedian(ratio) / wh
-        keep = solved & (dof > 0) & (out["cost"] <= s2_0 * _chi2_quantile(dof))
+        keep = solved & (dof > 0) & (out["cost"] <= s2_0 * chi2_quantile(dof))
         total_dof = jnp.sum(jnp.where(keep, dof, 0.0))
         s2 = jnp.sum(jnp.where(keep, out["cost"], 0.0)) / jnp.maximum(total_dof, 1.0)
         s2 = jnp.where(total_dof > 0, s2, jnp.nan)
@@ -240,10 +240,10 @@ def _solve_batch_all(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
         s2_0 = s2
 
     high = jnp.zeros_like(solved)
-    high = high | (chi2_usable & (dof > 0) & (out["cost"] > s2 * _chi2_quantile(dof)))
+    high = high | (chi2_usable & (dof > 0) & (out["cost"] > s2 * chi2_quantile(dof)))
     # Too few residual dof for a calibrated χ² test (a short call): still flag frames a
     # hundred times beyond the robust (median) level, e.g. a random frame among a few good.
-    high = high | (~chi2_usable & (dof > 0) & (out["cost"] > 100.0 * s2_0 * _chi2_quantile(dof)))
+    high = high | (~chi2_usable & (dof > 0) & (out["cost"] > 100.0 * s2_0 * chi2_quantile(dof)))
     if max_rms_px is not None:
         high = high | (out["rms"] > max_rms_px)
     # Per candidate (T, 2): the actual cost rise over the solution and the one the covariance

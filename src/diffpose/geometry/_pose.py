@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _so3
+from . import so3 as _so3
 
 
 class Pose(eqx.Module):

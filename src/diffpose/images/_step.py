@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..estimate._camera import Camera, gauss_newton, linearise, rotation_entries
+from ..estimate import Camera, gauss_newton, linearise, rotation_entries
 from ..geometry import Pose, XrayGeometry
 
 

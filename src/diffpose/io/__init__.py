@@ -40,3 +40,18 @@ from ..calibrate import read_mayacam as read_mayacam
 from ..calibrate import write_mayacam as write_mayacam
 from ._undistortion import LookupDistortion as LookupDistortion
 from ._undistortion import read_xmalab_undistortion as read_xmalab_undistortion
+
+# The CSV tables of the command line (bodies, first-frame clicks, tracks, marker layouts) and
+# the cell-level readers the application layer parses its own tables with. Two readers remain
+# (`csv_rows` skips `#` comment lines and reports an unreadable file as ValueError;
+# `read_csv_rows` keeps every non-blank line and raises FileNotFoundError): one CSV layer is
+# open work (issue 14).
+from ._cells import read_rows as read_csv_rows
+from ._tables import number as csv_number
+from ._tables import read_body_csv
+from ._tables import read_initial_csv
+from ._tables import read_markers_csv
+from ._tables import rows as csv_rows
+from ._tables import write_body_csv
+from ._tables import write_initial_csv
+from ._tables import write_track_csv

@@ -30,7 +30,7 @@ from .._outputs import atomic_file
 from ..geometry import Pose
 from ._cells import fail, numbers
 from ._poses import _quaternion_from_matrix, pose_from_matrices, poses_dict
-from ._units import unit_scale_mm
+from .._units import unit_scale_mm
 
 _SEP = re.compile(r"\s*,\s*|\s+")
 LAYOUTS = ("matrix", "xyzypr")

@@ -46,7 +46,7 @@ from collections.abc import Iterator, Mapping, Sequence
 import numpy as np
 
 from .._outputs import atomic_file
-from ._units import unit_scale_mm
+from .._units import unit_scale_mm
 from ._cells import fail, fmt, is_number, numbers, read_rows, trim_trailing
 
 _COL2D = re.compile(r"^(?P<name>.+)_cam(?P<cam>\d+)_(?P<axis>[XY])$")
