@@ -158,6 +158,7 @@ def fmt_table(headers, rows, markdown=False):
         lines += ["| " + " | ".join(r) + " |" for r in cells[1:]]
         return "\n".join(lines)
     w = [max(len(r[i]) for r in cells) for i in range(len(headers))]
-    line = lambda r: "  ".join(c.rjust(w[i]) if i else c.ljust(w[i]) for i, c in enumerate(r))
+    def line(r):
+        return "  ".join(c.rjust(w[i]) if i else c.ljust(w[i]) for i, c in enumerate(r))
     sep = "  ".join("-" * x for x in w)
     return "\n".join([line(cells[0]), sep] + [line(r) for r in cells[1:]])

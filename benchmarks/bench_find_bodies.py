@@ -6,9 +6,10 @@ hidden per body (≥ 4 stay), 20 clutter beads (0.4-0.8 mm) elsewhere, 1000 × 1
 frames (12 bits, texture background). Counts per body: correct (every reported bead within
 1 px of its true blob, no hidden bead reported), wrong and confident (FOUND but not
 correct), not confident (any other status). Times are per frame, detection included, of a
-second call on the same frame (compilation excluded: a new shape bucket compiles once). `sigma_px` is the calibrated
-centroid noise of these frames (tests' `SIGMA`). "symmetric": the visible beads have a
-distance-preserving relabelling, so no image can identify them (reported AMBIGUOUS).
+second call on the same frame (compilation excluded: a new shape bucket compiles once).
+`sigma_px` is the calibrated centroid noise of these frames (tests' `SIGMA`). "symmetric":
+the visible beads have a distance-preserving relabelling, so no image can identify them
+(reported AMBIGUOUS).
 "err px": RMS per axis of the correct matches' blob centroids against the true projections
 (what `sigma_px` should be).
 
@@ -26,8 +27,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-import diffpose as dp  # noqa: E402
 from test_find_bodies import GEOMETRY, SIGMA, check, make_scene  # noqa: E402
+
+import diffpose as dp  # noqa: E402
 
 
 def symmetric(markers, visible, tol_mm=0.5):

@@ -59,8 +59,8 @@ def main(argv=None):
                 ("Autoscoper .tra (xyzypr)", lambda p: io.write_tra(p, poses, layout="xyzypr"),
                  lambda p: io.read_tra(p, names=list(poses), layout="xyzypr"))):
             p = os.path.join(tmp, "poses.csv")
-            _, tw = timed(lambda: write(p))
-            got, tr = timed(lambda: read(p))
+            _, tw = timed(lambda: write(p))  # noqa: B023 (called in this iteration)
+            got, tr = timed(lambda: read(p))  # noqa: B023 (called in this iteration)
             err = max(float(np.abs(np.asarray(got[k].as_matrix()) - ref[k]).max())
                       for k in poses)
             print(f"{label}, {t} frames x {args.bodies} bodies: write {tw:.2f} s, read "

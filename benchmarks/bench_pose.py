@@ -36,10 +36,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import cv2  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+from _scene import (  # noqa: E402
+    DOF_DET,
+    DOF_WORLD,
+    bead_layout,
+    camera_matrix,
+    correct_mask,
+    detector_block,
+    efficiency,
+    fmt_table,
+    make_scene,
+    pose_errors,
+)
 
 import diffpose as dp  # noqa: E402
-from _scene import (DOF_DET, DOF_WORLD, bead_layout, camera_matrix,  # noqa: E402
-                    correct_mask, detector_block, efficiency, fmt_table, make_scene, pose_errors)
 
 
 def run_diffpose(scene, repeats, pass_sigma):

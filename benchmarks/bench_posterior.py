@@ -53,8 +53,12 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import diffpose as dp  # noqa: E402
-from diffpose.analysis import LaplaceMove, ShortChainWarning, check_laplace  # noqa: E402
-from diffpose.analysis import sample_posterior  # noqa: E402
+from diffpose.analysis import (  # noqa: E402
+    LaplaceMove,
+    ShortChainWarning,
+    check_laplace,
+    sample_posterior,  # noqa: E402
+)
 
 
 def _trivial(x):

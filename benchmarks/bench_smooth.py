@@ -65,10 +65,12 @@ def run(frames, beads, sigma, seed, repeats, q_ref=None):
     g = seq.geometry
     fit0, seq_first, seq_times = timed(lambda: dp.solve_sequence(body, px, g), repeats)
     fit, sm_first, sm_times = timed(
-        lambda: dp.solve_smoothed(body, px, g, times_s=seq.times_s, init=fit0, **SMOOTH_KW), repeats)
+        lambda: dp.solve_smoothed(body, px, g, times_s=seq.times_s, init=fit0, **SMOOTH_KW),
+        repeats)
     q = np.asarray(fit.smoothing)
     _, fx_first, fx_times = timed(
-        lambda: dp.solve_smoothed(body, px, g, times_s=seq.times_s, init=fit0, smoothing=q, **SMOOTH_KW),
+        lambda: dp.solve_smoothed(body, px, g, times_s=seq.times_s, init=fit0, smoothing=q,
+                                  **SMOOTH_KW),
         repeats)
     q_ref = q if q_ref is None else q_ref
     fit_ref, _, ref_times = timed(
@@ -80,7 +82,8 @@ def run(frames, beads, sigma, seed, repeats, q_ref=None):
                          g.pixel_spacing_mm, g.shape)
     fit0c = dp.solve_sequence(body, px, gc)
     fitc, _, c_times = timed(
-        lambda: dp.solve_smoothed(body, px, gc, times_s=seq.times_s, init=fit0c, **SMOOTH_KW), repeats)
+        lambda: dp.solve_smoothed(body, px, gc, times_s=seq.times_s, init=fit0c, **SMOOTH_KW),
+        repeats)
     truth = seq.femur_pose
 
     def rmse(pose, shift=0.0):

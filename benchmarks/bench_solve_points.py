@@ -40,7 +40,7 @@ def scene(frames: int, seed: int = 0):
         rv = np.stack([0.3 * np.sin(2 * np.pi * t + j), 0.2 * np.cos(np.pi * t), 0.1 + 0 * t], 1)
         tr = np.stack([10 * np.sin(t) + 30 * j - 15, 5 * np.cos(t), 600 + 4 * np.sin(3 * t)], 1)
         pose = dp.Pose.from_rotvec(rv, tr)
-        world = jax.vmap(lambda p: p.apply(body.markers_mm))(pose)
+        world = jax.vmap(lambda p: p.apply(body.markers_mm))(pose)  # noqa: B023 (called in this iteration)
         px = np.asarray(dp.project(geometry, world)) + rng.normal(0, 0.1, (frames, 5, 2))
         px[rng.random((frames, 5)) < 0.01] = np.nan
         bodies[name] = body
@@ -75,7 +75,7 @@ def main() -> None:
                                 plots=not args.no_plots)
 
         def run_bare():
-            for j, (name, body) in enumerate(bodies.items()):
+            for j, (_name, body) in enumerate(bodies.items()):
                 fit = dp.solve_sequence(body, px[:, 5 * j:5 * j + 5], geometry)
                 fit.status.block_until_ready()
 

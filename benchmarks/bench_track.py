@@ -25,8 +25,7 @@ import time
 import numpy as np
 
 import diffpose as dp
-from diffpose.simulate import simulate_knee_cine
-from diffpose.simulate import ImagingParams
+from diffpose.simulate import ImagingParams, simulate_knee_cine
 
 
 def public_api_loop(frames, seq, clicks):

@@ -38,7 +38,6 @@ import time
 import numpy as np
 
 import diffpose as dp
-
 from diffpose import monte_carlo_calibration, propagate_calibration, propagate_relative
 from diffpose.analysis import draw_geometries
 

@@ -42,11 +42,21 @@ import numpy as np
 import diffpose as dp
 
 try:  # the public names, once diffpose.analysis re-exports them
-    from diffpose.analysis import (design_markers, monte_carlo_sd, out_of_plane_sd, plot_design,
-                                   verify_design)
+    from diffpose.analysis import (
+        design_markers,
+        monte_carlo_sd,
+        out_of_plane_sd,
+        plot_design,
+        verify_design,
+    )
 except ImportError:  # pragma: no cover - until then
-    from diffpose.analysis import monte_carlo_sd, out_of_plane_sd
-    from diffpose.analysis import design_markers, plot_design, verify_design
+    from diffpose.analysis import (
+        design_markers,
+        monte_carlo_sd,
+        out_of_plane_sd,
+        plot_design,
+        verify_design,
+    )
 
 LO = np.array([-25.0, -20.0, -5.0])
 HI = np.array([25.0, 20.0, 45.0])

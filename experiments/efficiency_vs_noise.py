@@ -35,11 +35,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+from _scene import (  # noqa: E402
+    DOF_DET,
+    SCENES,
+    correct_mask,
+    efficiency,
+    fmt_table,
+    layout_quality,
+    make_scene,
+    pose_errors,
+    well_spread_layout,
+)
 
 import diffpose as dp  # noqa: E402
-from _scene import (DOF_DET, SCENES, correct_mask, efficiency, fmt_table,  # noqa: E402
-                    layout_quality, make_scene, pose_errors, well_spread_layout)
-
 
 CHI2_6_1E6 = 38.258  # chi2 quantile, 6 DOF, upper tail 1e-6
 

@@ -181,7 +181,8 @@ def table(rows, markdown: bool) -> str:
     head = ("case", "method", "t_out bias mm", "seq. bias RMS mm", "t_out RMS mm",
             "in-plane RMS mm", "rot RMS deg", "SID err RMS mm", "pp err RMS px",
             "tilt err RMS deg")
-    fmt = lambda r: (r[0], r[1]) + tuple(f"{x:.3f}" for x in r[2:])
+    def fmt(r):
+        return (r[0], r[1]) + tuple(f"{x:.3f}" for x in r[2:])
     if markdown:
         out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         out += ["| " + " | ".join(fmt(r)) + " |" for r in rows]

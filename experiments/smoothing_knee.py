@@ -293,7 +293,7 @@ def main(argv=None):
                        "grid": {"BW oracle": [], "MA oracle": []}} for b in ("femur", "tibia")}
             fl = {"true": [], "speed": [], "frac": [], **{m: [] for m in METHODS}}
             inf = []
-            for s, (p, ph, _) in enumerate(phantoms):
+            for s, (_p, ph, _) in enumerate(phantoms):
                 seq = make_sequence(s, sigma, ph, args.cycles)
                 truths = seq.poses
                 res = run_case(seq, seq.pixels, truths, k, seq.fps)
@@ -432,7 +432,7 @@ def main(argv=None):
             per = {m: [] for m in METHODS if "oracle" not in m}
             win_all = {m: [] for m in per}
             whole = {m: [] for m in per}
-            for s, (p, ph, _) in enumerate(phantoms):
+            for s, (_p, ph, _) in enumerate(phantoms):
                 if case == "triangle":
                     seq = make_sequence(s, sigma, ph, args.cycles, profile="triangle")
                     truths, pixels = seq.poses, seq.pixels

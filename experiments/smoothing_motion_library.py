@@ -15,10 +15,10 @@ Methods (errors of the user's body origin and rotation, on the detector axes):
   filter their exports.
 
 Printed per case (pooled over its trials: at least `--seeds`, and enough for `--frames`
-frames; each trial a new motion of the case's kind and new noise): per-frame RMSE / method RMSE for in-plane translation
-(u, v), out-of-plane translation and the three rotations (> 1 = better than per-frame), and the
-coverage of the smoothed covariance's 95% intervals (each DOF) with its largest standard
-error (from the spread over trials).
+frames; each trial a new motion of the case's kind and new noise): per-frame RMSE / method
+RMSE for in-plane translation (u, v), out-of-plane translation and the three rotations
+(> 1 = better than per-frame), and the coverage of the smoothed covariance's 95% intervals
+(each DOF) with its largest standard error (from the spread over trials).
 Targets: in-plane and rotation ratios >= 1.00 on every case, out-of-plane >= 1.5 on chewing
 and >= 3 on the knee, coverage in [0.93, 0.97].
 

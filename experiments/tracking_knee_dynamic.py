@@ -17,8 +17,7 @@ import argparse
 import numpy as np
 
 import diffpose as dp
-from diffpose.simulate import ImagingParams, SceneBody, render_frames
-from diffpose.simulate import knee_anatomy
+from diffpose.simulate import ImagingParams, SceneBody, knee_anatomy, render_frames
 
 THESIS = {  # Table 3-2: bias, SD (translations µm, rotations 1e-3 degrees)
     "bias": (0.0, -0.2, 0.2, 0.1, 0.0, 0.0),

@@ -19,8 +19,7 @@ import time
 import numpy as np
 
 import diffpose as dp
-from diffpose.simulate import simulate_stylus_cine, stylus_sequence
-from diffpose.simulate import ImagingParams
+from diffpose.simulate import ImagingParams, simulate_stylus_cine, stylus_sequence
 
 
 def run(seed: int, targets: int, dose: float, median_px: int):

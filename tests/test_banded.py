@@ -13,9 +13,7 @@ import optimistix as optx
 import pytest
 
 import diffpose as dp
-from diffpose.estimate import _banded
-from diffpose.estimate import _smooth
-from diffpose.estimate import Camera
+from diffpose.estimate import Camera, _banded, _smooth
 
 F64 = jnp.float64
 

@@ -6,14 +6,12 @@ import json
 
 import numpy as np
 import pytest
+from _batch_helpers import dying_runner  # noqa: E402  (tests/ is on sys.path)
+from test_cli_solve import JAW, SKULL, _mayacam, _scene  # noqa: E402
 
 from diffpose import cli
 from diffpose._batch import load_study, run_batch
 from diffpose.io import write_xmalab_points, write_xmalab_reference
-
-from _batch_helpers import dying_runner  # noqa: E402  (tests/ is on sys.path)
-from test_cli_solve import JAW, SKULL, _mayacam, _scene  # noqa: E402
-
 
 STUDY = """
 [study]
@@ -54,8 +52,9 @@ points = "no_such_points.csv"
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
-    from diffpose.io import write_xmalab_points3d
     import jax
+
+    from diffpose.io import write_xmalab_points3d
 
     d = tmp_path_factory.mktemp("batch")
     geometry, bodies, poses, pixels = _scene()

@@ -7,9 +7,7 @@ import pytest
 
 import diffpose as dp
 from diffpose import cli
-from diffpose.simulate import simulate_cage_image
-from diffpose.simulate import calibration_cage_phantom
-from diffpose.simulate import ImagingParams
+from diffpose.simulate import ImagingParams, calibration_cage_phantom, simulate_cage_image
 
 
 @pytest.fixture(scope="module")

@@ -13,8 +13,8 @@ from diffpose.calibrate import (
     dlt_project,
     geometry_to_dlt,
     load_calibration,
+    read_mayacam,
 )
-from diffpose.calibrate import read_mayacam
 
 SHAPE = (768, 1024)
 

@@ -12,7 +12,7 @@ import pytest
 import diffpose as dp
 from diffpose import cli
 from diffpose.calibrate import geometry_from_camera_matrix
-from diffpose.io import (write_xmalab_points, write_xmalab_points3d, write_xmalab_reference)
+from diffpose.io import write_xmalab_points, write_xmalab_points3d, write_xmalab_reference
 from diffpose.pipeline import solve_points
 
 T = 120
@@ -50,7 +50,7 @@ def _scene(seed=0):
         poses[name] = dp.Pose.from_rotvec(rv, tr)
     pixels = {}
     for name, b in bodies.items():
-        world = jax.vmap(lambda p: p.apply(b.markers_mm))(poses[name])
+        world = jax.vmap(lambda p: p.apply(b.markers_mm))(poses[name])  # noqa: B023 (called in this iteration)
         pixels[name] = np.asarray(dp.project(geometry, world)) + rng.normal(0, 0.1, (T, 5, 2))
     pixels["jaw"][7, 1] = np.nan  # one marker not tracked in one frame
     pixels["skull"][30:33] = np.nan  # the skull lost for three frames
@@ -195,7 +195,7 @@ def test_bodies_as_marker_names_with_3d_points(scene, tmp_path, capsys):
     """`--body jaw=m1,m2,...` with an XMALab 3D points file: the body frame is the world at the
     first frame where every marker has a position."""
     d, geometry, bodies, poses, _ = scene
-    world = {n: np.asarray(jax.vmap(lambda p: p.apply(bodies[n].markers_mm))(poses[n]))
+    world = {n: np.asarray(jax.vmap(lambda p: p.apply(bodies[n].markers_mm))(poses[n]))  # noqa: B023 (called in this iteration)
              for n in bodies}
     pts3d = np.concatenate([world["jaw"], world["skull"]], axis=1)[:10].copy()
     pts3d[0, 2] = np.nan  # frame 0 incomplete for the jaw: frame 1 defines its frame

@@ -7,10 +7,8 @@ import pytest
 
 import diffpose as dp
 from diffpose import cli
-from diffpose.io import (read_body_csv, read_initial_csv, write_body_csv,
-                                 write_initial_csv)
-from diffpose.simulate import simulate_knee_cine
-from diffpose.simulate import ImagingParams
+from diffpose.io import read_body_csv, read_initial_csv, write_body_csv, write_initial_csv
+from diffpose.simulate import ImagingParams, simulate_knee_cine
 
 
 @pytest.fixture(scope="module")

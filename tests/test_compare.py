@@ -7,14 +7,13 @@ import os
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import random_frames
 from scipy import stats
 
 import diffpose as dp
 from diffpose._cli_compare import add_compare_parser, run_compare
 from diffpose.analysis import check_lag, compare_poses, error_statistics, pose_dofs
 from diffpose.plots import plot_comparison, plot_kinematics, plot_pose_uncertainty
-
-from conftest import random_frames
 
 
 def _readonly(a):
@@ -33,7 +32,11 @@ def _motion(T, rate=250.0, lag_frames=0.0, depth=700.0):
     return rv, tr
 
 
-def _random_cov(rng, T, scale=np.array([2e-3, 2e-3, 1e-3, 0.05, 0.05, 0.8])):
+_COV_SCALE = (2e-3, 2e-3, 1e-3, 0.05, 0.05, 0.8)
+
+
+def _random_cov(rng, T, scale=_COV_SCALE):
+    scale = np.asarray(scale)
     a = rng.normal(size=(T, 6, 6)) * 0.3 + np.eye(6)
     c = np.einsum("tij,tkj->tik", a, a)
     return c * np.outer(scale, scale)

@@ -9,12 +9,11 @@ import warnings
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _arrays import as_kind
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import diffpose as dp
-
-from _arrays import as_kind
 
 GEOM = dp.XrayGeometry.from_sid(1100.0, 0.2, (1000, 1000))  # the issue's `g`
 

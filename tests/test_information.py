@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from conftest import random_frames
 
 import diffpose as dp
-from conftest import random_frames
 from diffpose.estimate import check_linearisation
 
 N = 4000  # SE of a variance ratio ≈ sqrt(2/N) = 0.022; SE of a 95% coverage ≈ 0.0034

@@ -21,10 +21,16 @@ from PIL import Image
 from pydicom.data import get_testdata_file
 from pydicom.encaps import encapsulate
 
-from diffpose.io import _dicom_write
-from diffpose.io import TRANSFER_SYNTAXES, write_dicom
-from diffpose.io import GeometryHints, LazyFrames, RadiographReadError, blank_frames
-from diffpose.io import read_radiographs
+from diffpose.io import (
+    TRANSFER_SYNTAXES,
+    GeometryHints,
+    LazyFrames,
+    RadiographReadError,
+    _dicom_write,
+    blank_frames,
+    read_radiographs,
+    write_dicom,
+)
 from diffpose.io._stack import natural_key, read_image_stack, write_png_stack
 
 LOSSLESS = ["explicit", "implicit", "rle", "jpeg-ls-lossless", "jpeg2000-lossless"]

@@ -15,8 +15,15 @@ import optimistix as optx
 import pytest
 
 import diffpose as dp
-from diffpose.calibrate import GeometryPrior, JointFit, _joint, refine_jointly
-from diffpose.calibrate import BASE_NAMES, Reference, geometry_from_theta
+from diffpose.calibrate import (
+    BASE_NAMES,
+    GeometryPrior,
+    JointFit,
+    Reference,
+    _joint,
+    geometry_from_theta,
+    refine_jointly,
+)
 
 T = 500
 SIGMA = 0.1
@@ -213,7 +220,8 @@ def _arrow_and_dense(problem, lam):
         lambda y: (jvp(y), jax.tree.map(lambda v: jnp.sqrt(lam) * v, y)), struct)
     x_lm, _, _ = solver.compute(solver.init(damped, {}),
                                 (res0, jax.tree.map(jnp.zeros_like, y0)), {})
-    flat = lambda t: jax.flatten_util.ravel_pytree(t)[0]
+    def flat(t):
+        return jax.flatten_util.ravel_pytree(t)[0]
     return flat(x), result == lx.RESULTS.successful, covs, flat(x_lm), dense, r_flat
 
 

@@ -2,15 +2,11 @@
 (issue 10: a mask argument crashed on NumPy arrays). Each gives the same answer as the same
 call with the hidden points set to NaN (or, where NaN is not a mask, as the NumPy mask)."""
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
-
-import diffpose as dp
-
 from _arrays import KINDS, as_kind
 
-
+import diffpose as dp
 
 
 @pytest.fixture(scope="module")

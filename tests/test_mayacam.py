@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 import diffpose as dp
-from diffpose.calibrate import geometry_to_dlt
 from diffpose.calibrate import (
     geometry_from_camera_matrix,
     geometry_to_camera_matrix,
+    geometry_to_dlt,
     read_mayacam,
     read_mayacam_parts,
     write_mayacam,

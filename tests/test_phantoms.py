@@ -7,14 +7,25 @@ import pytest
 
 import diffpose as dp
 from diffpose.calibrate import CalibrationCage
-from diffpose.simulate import knee_flexion_sequence
-from diffpose.simulate import (SimulatedCine, knee_occluder, simulate_cage_image,
-                                     simulate_grid_image, simulate_knee_cine,
-                                     simulate_stylus_cine, stylus_sequence)
-from diffpose.simulate import (STYLUS_BALL_RADIUS_MM, cage_scene, cage_view_geometry,
-                                         calibration_cage_phantom, grid_phantom, skull_phantom,
-                                         stylus_phantom)
-from diffpose.simulate import ImagingParams, Renderer
+from diffpose.simulate import (
+    STYLUS_BALL_RADIUS_MM,
+    ImagingParams,
+    Renderer,
+    SimulatedCine,
+    cage_scene,
+    cage_view_geometry,
+    calibration_cage_phantom,
+    grid_phantom,
+    knee_flexion_sequence,
+    knee_occluder,
+    simulate_cage_image,
+    simulate_grid_image,
+    simulate_knee_cine,
+    simulate_stylus_cine,
+    skull_phantom,
+    stylus_phantom,
+    stylus_sequence,
+)
 
 
 def test_stylus_phantom_layout():

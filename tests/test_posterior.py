@@ -11,7 +11,6 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import diffpose as dp  # noqa: E402
-from diffpose.analysis._corner import DETECTOR_LABELS, corner_plot  # noqa: E402
 from diffpose.analysis import (  # noqa: E402
     PosePrior,
     Posterior,
@@ -19,6 +18,7 @@ from diffpose.analysis import (  # noqa: E402
     check_laplace,
     sample_posterior,
 )
+from diffpose.analysis._corner import DETECTOR_LABELS, corner_plot  # noqa: E402
 
 SIGMA = 0.05
 

@@ -7,10 +7,15 @@ import numpy as np
 import pytest
 
 import diffpose as dp
-from diffpose.simulate import knee_flexion_sequence
+from diffpose.simulate import (
+    BeadTruth,
+    ImagingParams,
+    Renderer,
+    SceneBody,
+    knee_flexion_sequence,
+    render_frames,
+)
 from diffpose.simulate._distortion import IntensifierDistortion
-from diffpose.simulate import (BeadTruth, ImagingParams, Renderer, SceneBody,
-                                           render_frames)
 
 GEOM = dp.XrayGeometry.from_sid(1100.0, 0.2, (200, 240))
 # Noise-free-friendly settings: flat background, no scatter, no PSF, no motion.

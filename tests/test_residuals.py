@@ -1,9 +1,9 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+from conftest import random_frames
 
 import diffpose as dp
-from conftest import random_frames
 
 
 def test_residuals_zero_at_truth_and_masks(body, tilted_geometry):

@@ -8,9 +8,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import random_frames
 
 import diffpose as dp
-from conftest import random_frames
 
 GEOMETRY_FIELDS = ("source_mm", "detector_origin_mm", "detector_u", "detector_v",
                    "pixel_spacing_mm")

@@ -5,10 +5,9 @@ per-frame solve; bad frames bridged, never reported OK; masks and dtypes of ever
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _arrays import as_kind
 
 import diffpose as dp
-
-from _arrays import as_kind
 
 SIGMA = 0.15
 
@@ -210,7 +209,7 @@ def test_bad_input_names_the_argument(chewing):
     bad_times = {"duplicated": np.where(np.arange(t.size) == 5, t[4], t),
                  "decreasing": t[::-1].copy(), "NaN": np.where(np.arange(t.size) == 3,
                                                                np.nan, t)}
-    for what, tt in bad_times.items():
+    for _what, tt in bad_times.items():
         with pytest.raises(ValueError, match="times_s"):
             dp.solve_smoothed(b, px, g, times_s=tt)
     with pytest.raises(ValueError, match="times_s must have shape"):

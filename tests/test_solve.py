@@ -2,9 +2,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import random_frames
 
 import diffpose as dp
-from conftest import random_frames
 
 
 def rot_err(a, b):

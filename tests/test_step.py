@@ -7,9 +7,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import random_frames
 
 import diffpose as dp
-from conftest import random_frames
 from diffpose.images._step import FrameSolver
 
 
@@ -71,7 +71,7 @@ def test_noisy_frame_is_the_least_squares_optimum(body, scene, tilted_geometry):
         fit = dp.Pose(quat[i], trans[i])
         # the least-squares optimum: the cost's gradient in the pose tangent vanishes
         fn = jax.jit(lambda d, b=b, i=i: dp.reprojection_residuals(
-            fit.retract(d), b, noisy[i], tilted_geometry).reshape(-1))
+            fit.retract(d), b, noisy[i], tilted_geometry).reshape(-1))  # noqa: B023 (called in this iteration)
         jac = np.asarray(jax.jacfwd(fn)(jnp.zeros(6)))
         r = np.asarray(fn(jnp.zeros(6)))
         assert np.abs(jac.T @ r).max() < 1e-7 * np.abs(jac).max() * np.linalg.norm(r)

@@ -6,9 +6,9 @@ import csv
 
 import numpy as np
 import pytest
+from conftest import random_frames
 
 import diffpose as dp
-from conftest import random_frames
 from diffpose.images import Track, TrackStatus
 from diffpose.io import _tables
 

@@ -341,10 +341,9 @@ def _geometry(path, units):
 
 def run_compare(args) -> int:
     """Run `diffpose compare` with parsed `args`; prints the report and returns 0."""
+    from ._outputs import check_out_dir
     from .analysis import compare_poses
     from .geometry import Pose
-
-    from ._outputs import check_out_dir
 
     out = check_out_dir(args.out, label="--out")
     est_fmt = args.format

@@ -295,7 +295,7 @@ class RunFolder:
 
     def _staged(self) -> list[str]:
         names = []
-        for dp, dirs, files in os.walk(self.staging):
+        for dp, _dirs, files in os.walk(self.staging):
             for f in files:
                 names.append(os.path.relpath(os.path.join(dp, f), self.staging))
         return sorted(names)

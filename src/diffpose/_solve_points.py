@@ -34,7 +34,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -496,7 +496,7 @@ def _write_summary(path, sol: PointsSolution, geometry) -> None:
             sd = fit.std_detector(geometry)
 
             def med(x):
-                x = np.asarray(x)[ok]
+                x = np.asarray(x)[ok]  # noqa: B023 (called in this iteration)
                 return f"{np.median(x):.6g}" if x.size else ""
 
             f.write(",".join([n, str(len(sol.markers[n])), str(sol.num_frames),
@@ -617,8 +617,8 @@ def solve_points(points, bodies: Mapping, calibration, *, camera: int = 1, units
     name), fewer than 4 markers, a camera not in the file, unknown units, `moving`/`reference`
     not among the bodies, the output folder.
     """
-    from .estimate import solve_sequence, solve_smoothed
     from ._units import unit_scale_mm
+    from .estimate import solve_sequence, solve_smoothed
     from .pipeline import CARDAN_SEQUENCES, joint_kinematics, resolve_pair
 
     unit_scale_mm(units)

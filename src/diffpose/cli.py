@@ -92,7 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0, metavar="S",
                       help="seed of the anatomy texture and image noise (default: 0)")
     demo.add_argument("--dose", type=_positive_float, default=4000.0, metavar="PHOTONS",
-                      help="photons per pixel of the unattenuated beam (default: 4000, the flat panel's clinical level)")
+                      help="photons per pixel of the unattenuated beam (default: 4000, the flat "
+                           "panel's clinical level)")
     demo.set_defaults(func=_run_demo)
 
     cal = sub.add_parser(
@@ -367,8 +368,13 @@ def _read_pixels(path, count):
 def _run_calibrate(args) -> int:
     import numpy as np
 
-    from .calibrate import CalibrationCage, calibrate_cage, geometry_to_dlt, save_calibration
-    from .calibrate import write_mayacam
+    from .calibrate import (
+        CalibrationCage,
+        calibrate_cage,
+        geometry_to_dlt,
+        save_calibration,
+        write_mayacam,
+    )
 
     spacing = args.pixel_spacing
     if spacing is not None and len(spacing) > 2:

@@ -198,8 +198,7 @@ def run_demo(out_dir="diffpose_demo", *, cycles: float = 3, fps: float = 30.0, s
     import time
 
     from .calibrate import save_calibration
-    from .io import write_dicom
-    from .io import write_body_csv, write_initial_csv
+    from .io import write_body_csv, write_dicom, write_initial_csv
     from .pipeline import run_track
     from .simulate import ImagingParams, simulate_knee_cine
 

@@ -24,12 +24,12 @@ import os
 
 import numpy as np
 
-from .analysis import cardan_angles, relative_pose
-from .geometry import XrayGeometry, project
-from .images import DetectionParams, Track, TrackingParams, TrackStatus, track
 from ._outputs import PLOT_LOCK, RunFolder, atomic_file, atomic_path, check_out_dir, inputs_record
 from ._solve_points import PointsSolution as PointsSolution
 from ._solve_points import solve_points as solve_points
+from .analysis import cardan_angles, relative_pose
+from .geometry import XrayGeometry, project
+from .images import DetectionParams, Track, TrackingParams, TrackStatus, track
 from .io import read_body_csv, read_initial_csv, write_track_csv
 
 __all__ = ["joint_kinematics", "track_to_outputs", "run_track", "write_overlay", "solve_points",

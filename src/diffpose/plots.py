@@ -136,9 +136,9 @@ def plot_comparison(comparison, path="comparison.png", *, axes: str | None = Non
     bias and the limits of agreement (bias ± 1.96 SD). The default follows Krouwer (Stat. Med.
     2008): when one method is a reference and the other is much noisier (a single-plane
     out-of-plane translation), the mean carries the noisy method's error and draws a spurious
-    slope; the reference's value does not. Bottom row: the error against time (or frame), with the reported per-frame
-    95% interval (± z·SD) shaded when the estimate carries covariances. Rotations in degrees,
-    translations in mm.
+    slope; the reference's value does not. Bottom row: the error against time (or frame), with
+    the reported per-frame 95% interval (± z·SD) shaded when the estimate carries
+    covariances. Rotations in degrees, translations in mm.
 
     Arguments:
         comparison: a `Comparison`.

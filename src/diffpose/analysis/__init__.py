@@ -1,8 +1,9 @@
 """Analysis: joint kinematics, error budgets and marker design, posteriors and propagation."""
 
-from ._kinematics import cardan_angles as cardan_angles
-from ._kinematics import relative_pose as relative_pose
-from ._kinematics import rotation_from_cardan as rotation_from_cardan
+from ._agreement import ErrorStatistics as ErrorStatistics
+from ._agreement import LagCheck as LagCheck
+from ._agreement import check_lag as check_lag
+from ._agreement import error_statistics as error_statistics
 from ._budget import DOF_NAMES as DOF_NAMES
 from ._budget import BudgetSweep as BudgetSweep
 from ._budget import ErrorBudget as ErrorBudget
@@ -15,13 +16,19 @@ from ._budget import monte_carlo_sd as monte_carlo_sd
 from ._budget import out_of_plane_sd as out_of_plane_sd
 from ._budget import plot_error_budget as plot_error_budget
 from ._budget import rotate_view as rotate_view
+from ._compare import Comparison as Comparison
+from ._compare import compare_poses as compare_poses
+from ._compare import pose_dofs as pose_dofs
+from ._corner import corner_plot as corner_plot
 from ._design import Design as Design
 from ._design import DesignCheck as DesignCheck
 from ._design import DesignHistory as DesignHistory
 from ._design import design_markers as design_markers
 from ._design import plot_design as plot_design
 from ._design import verify_design as verify_design
-from ._corner import corner_plot as corner_plot
+from ._kinematics import cardan_angles as cardan_angles
+from ._kinematics import relative_pose as relative_pose
+from ._kinematics import rotation_from_cardan as rotation_from_cardan
 from ._posterior import LaplaceMove as LaplaceMove
 from ._posterior import PosePrior as PosePrior
 from ._posterior import Posterior as Posterior
@@ -34,10 +41,3 @@ from ._propagation import draw_geometries as draw_geometries
 from ._propagation import monte_carlo_calibration as monte_carlo_calibration
 from ._propagation import propagate_calibration as propagate_calibration
 from ._propagation import propagate_relative as propagate_relative
-from ._agreement import ErrorStatistics as ErrorStatistics
-from ._agreement import LagCheck as LagCheck
-from ._agreement import check_lag as check_lag
-from ._agreement import error_statistics as error_statistics
-from ._compare import Comparison as Comparison
-from ._compare import compare_poses as compare_poses
-from ._compare import pose_dofs as pose_dofs

@@ -37,9 +37,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..calibrate import GROUPS, BASE_NAMES, Reference, geometry_from_theta, project_theta
-from ..estimate import (DETECTOR_DOF_NAMES, check_positive_scalar, solve_sequence,
-                        to_detector_frame, visibility)
+from ..calibrate import BASE_NAMES, GROUPS, Reference, geometry_from_theta, project_theta
+from ..estimate import (
+    DETECTOR_DOF_NAMES,
+    check_positive_scalar,
+    solve_sequence,
+    to_detector_frame,
+    visibility,
+)
 from ..geometry import Pose, RigidBody, XrayGeometry
 from ._kinematics import cardan_angles, relative_pose
 

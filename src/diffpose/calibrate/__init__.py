@@ -16,19 +16,10 @@ from ._dlt import dlt_project as dlt_project
 from ._dlt import geometry_from_dlt as geometry_from_dlt
 from ._dlt import geometry_to_dlt as geometry_to_dlt
 from ._formats import load_calibration as load_calibration
-from ._joint import GeometryPrior as GeometryPrior
-from ._joint import JointFit as JointFit
-from ._joint import refine_jointly as refine_jointly
 from ._formats import load_geometry as load_geometry
 from ._formats import save_calibration as save_calibration
-from ._mayacam import BrownConradyPixels as BrownConradyPixels
-from ._mayacam import geometry_from_camera_matrix as geometry_from_camera_matrix
-from ._mayacam import geometry_to_camera_matrix as geometry_to_camera_matrix
-from ._mayacam import read_mayacam as read_mayacam
-from ._mayacam import read_mayacam_parts as read_mayacam_parts
-from ._mayacam import write_mayacam as write_mayacam
-from ._mayacam1 import read_mayacam1_parts as read_mayacam1_parts
-from ._result import Calibration as Calibration
+from ._from_image import ImageCalibration as ImageCalibration
+from ._from_image import calibrate_from_image as calibrate_from_image
 from ._intensifier import IntensifierFit as IntensifierFit
 from ._intensifier import assign_grid_indices as assign_grid_indices
 from ._intensifier import fit_intensifier_distortion as fit_intensifier_distortion
@@ -36,17 +27,23 @@ from ._intensifier import fit_intensifier_from_image as fit_intensifier_from_ima
 from ._intensifier import undistort_image as undistort_image
 from ._intensifier import undistort_points as undistort_points
 from ._intensifier import undistortion_maps as undistortion_maps
-from ._multiview import MultiViewCalibration as MultiViewCalibration
-from ._multiview import refine_calibration as refine_calibration
-from ._from_image import ImageCalibration as ImageCalibration
-from ._from_image import calibrate_from_image as calibrate_from_image
 
 # Used by `analysis` (calibration propagation and posteriors over the geometry): the
 # geometry's parameter vector θ about a reference, and the parameter groups of the joint
 # refinement. Not part of the user-facing API (plain imports, so that the API reference
 # leaves them out).
 from ._joint import GROUPS
-from ._refine import BASE_NAMES
-from ._refine import Reference
-from ._refine import geometry_from_theta
-from ._refine import project_theta
+from ._joint import GeometryPrior as GeometryPrior
+from ._joint import JointFit as JointFit
+from ._joint import refine_jointly as refine_jointly
+from ._mayacam import BrownConradyPixels as BrownConradyPixels
+from ._mayacam import geometry_from_camera_matrix as geometry_from_camera_matrix
+from ._mayacam import geometry_to_camera_matrix as geometry_to_camera_matrix
+from ._mayacam import read_mayacam as read_mayacam
+from ._mayacam import read_mayacam_parts as read_mayacam_parts
+from ._mayacam import write_mayacam as write_mayacam
+from ._mayacam1 import read_mayacam1_parts as read_mayacam1_parts
+from ._multiview import MultiViewCalibration as MultiViewCalibration
+from ._multiview import refine_calibration as refine_calibration
+from ._refine import BASE_NAMES, Reference, geometry_from_theta, project_theta
+from ._result import Calibration as Calibration

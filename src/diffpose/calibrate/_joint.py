@@ -49,8 +49,17 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from ..estimate import (BEHIND_PENALTY_PX, MIN_DEPTH_MM, PoseFit, Status, check_inputs,
-                        check_positive_scalar, chi2_quantile, padded_length, solve_sequence)
+from ..estimate import (
+    BEHIND_PENALTY_PX,
+    MIN_DEPTH_MM,
+    PoseFit,
+    Status,
+    check_inputs,
+    check_positive_scalar,
+    chi2_quantile,
+    padded_length,
+    solve_sequence,
+)
 from ..geometry import Pose, RigidBody, XrayGeometry
 from ..geometry import so3 as _so3
 from ._refine import BASE_NAMES, Reference, geometry_from_theta, unpack
@@ -274,7 +283,8 @@ def _linearised(problem: _Problem):
     # (a detector shift looks like a camera rotation), has a large column but little
     # information once the poses are free.
     theta_norm = jnp.sqrt(jnp.sum(state.chol_s**2, axis=1)) / problem.theta_scale
-    good = lambda x: jnp.isfinite(x) & (x > 0)
+    def good(x):
+        return jnp.isfinite(x) & (x > 0)
     scales = (jnp.where(good(pose_norm), 1.0 / pose_norm, 1.0),
               jnp.where(good(theta_norm), 1.0 / theta_norm, 1.0))
     cov_s, cov_p, cov_x = ArrowLinearSolver.marginal_covariances(state)

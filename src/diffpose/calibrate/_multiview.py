@@ -32,8 +32,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from ..geometry import Pose, XrayGeometry
-from ..geometry import BrownConrady, IntensifierDistortion
+from ..geometry import BrownConrady, IntensifierDistortion, Pose, XrayGeometry
 from ._linear import geometry_from_parts
 from ._zhang import (
     extrinsics_from_homography,

@@ -1,31 +1,31 @@
 """Estimation: residuals, initialisation, pose solvers, statuses and information."""
 
+# Used by the other packages (calibrate, analysis, images): the projection kernel with its
+# analytic Jacobian, the safeguarded Gauss-Newton step, argument checks and the chi-square
+# test. Not part of the user-facing API (plain imports, so that the API reference leaves
+# them out; not re-exported by `diffpose`).
+from ._camera import (
+    BEHIND_PENALTY_PX,
+    MIN_DEPTH_MM,
+    Camera,
+    gauss_newton,
+    linearise,
+    rotation_entries,
+    usum,
+)
+from ._fit import DETECTOR_DOF_NAMES
 from ._fit import PoseFit as PoseFit
 from ._fit import to_detector_frame as to_detector_frame
 from ._information import check_linearisation as check_linearisation
 from ._information import crlb as crlb
 from ._residuals import ray_residuals as ray_residuals
 from ._residuals import reprojection_residuals as reprojection_residuals
+from ._residuals import visibility
+from ._smooth import solve_smoothed as solve_smoothed
+from ._solve import chi2_quantile, padded_length
 from ._solve import initial_pose as initial_pose
 from ._solve import solve_pose as solve_pose
 from ._solve import solve_sequence as solve_sequence
-from ._smooth import solve_smoothed as solve_smoothed
 from ._status import Status as Status
 from ._status import status_messages as status_messages
-
-# Used by the other packages (calibrate, analysis, images): the projection kernel with its
-# analytic Jacobian, the safeguarded Gauss-Newton step, argument checks and the chi-square
-# test. Not part of the user-facing API (plain imports, so that the API reference leaves them out; not re-exported by `diffpose`).
-from ._camera import BEHIND_PENALTY_PX
-from ._camera import MIN_DEPTH_MM
-from ._camera import Camera
-from ._camera import gauss_newton
-from ._camera import linearise
-from ._camera import rotation_entries
-from ._camera import usum
-from ._fit import DETECTOR_DOF_NAMES
-from ._residuals import visibility
-from ._solve import chi2_quantile
-from ._solve import padded_length
-from ._validate import check_inputs
-from ._validate import check_positive_scalar
+from ._validate import check_inputs, check_positive_scalar

@@ -30,11 +30,10 @@ import optimistix as optx
 
 from ..geometry import Pose, RigidBody, XrayGeometry
 from ..geometry import so3 as _so3
-from ._banded import (BandedSequenceSolver, band_from_jacobian, batched_gram,
-                      factor_least_squares)
+from ._banded import BandedSequenceSolver, band_from_jacobian, batched_gram, factor_least_squares
 from ._camera import Camera, linearise
 from ._fit import PoseFit
-from ._solve import chi2_quantile, _left_jacobian_apply, padded_length, solve_sequence
+from ._solve import _left_jacobian_apply, chi2_quantile, padded_length, solve_sequence
 from ._status import Status
 from ._strength import select_strength
 from ._validate import as_float_array

@@ -20,8 +20,8 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 import lineax as lx
+import numpy as np
 import optimistix as optx
 from jax.custom_derivatives import SymbolicZero
 

@@ -151,7 +151,8 @@ class Pose(eqx.Module):
         """
         delta = jnp.asarray(delta)
         dq = _so3.quat_from_rotvec(delta[..., :3])
-        return Pose(_so3.quat_multiply(dq, self.quaternion_wxyz), self.translation_mm + delta[..., 3:])
+        return Pose(_so3.quat_multiply(dq, self.quaternion_wxyz),
+                    self.translation_mm + delta[..., 3:])
 
     def local(self, other: "Pose") -> jnp.ndarray:
         """Inverse of `retract`: the tangent `(…,6)` that takes `self` to `other`."""

@@ -247,7 +247,6 @@ def _quad_family(markers, max_hidden: int, copies: int = 1):
         for m in range(n):
             if m in t:
                 continue
-            reach = float(np.min(dist[m, list(t)]))
             # anchor (first bead) nearest the fourth: the prediction error grows with it
             i = int(t[int(np.argmin(dist[m, list(t)]))])
             j, k = (x for x in t if x != i)

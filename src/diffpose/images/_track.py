@@ -814,8 +814,8 @@ class _Tracker:
                 # re-matching from the last pose, then (recovery 3) identification without a
                 # pose prior (find_bodies)
                 found = False
-                for attempt in (lambda: self.rematch(img, st, f, free, self.starts(st, f)),
-                                lambda: self.identify(img, st, f, free)):
+                for attempt in (lambda: self.rematch(img, st, f, free, self.starts(st, f)),  # noqa: B023 (called in this iteration)
+                                lambda: self.identify(img, st, f, free)):  # noqa: B023 (called in this iteration)
                     cand = attempt()
                     if cand is not None:
                         status3, r3, px3, det3 = cand

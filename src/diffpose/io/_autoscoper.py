@@ -27,10 +27,10 @@ from collections.abc import Sequence
 import numpy as np
 
 from .._outputs import atomic_file
+from .._units import unit_scale_mm
 from ..geometry import Pose
 from ._cells import fail, numbers
 from ._poses import _quaternion_from_matrix, pose_from_matrices, poses_dict
-from .._units import unit_scale_mm
 
 _SEP = re.compile(r"\s*,\s*|\s+")
 LAYOUTS = ("matrix", "xyzypr")

@@ -34,7 +34,7 @@ from pydicom.uid import (
 )
 
 from ._dicom_tags import float_tag, frame_times, geometry_hints
-from ._frames import LazyFrames, Radiographs, RadiographReadError
+from ._frames import LazyFrames, RadiographReadError, Radiographs
 
 _PIXEL_DATA = 0x7FE00010
 _FLOAT_PIXEL_DATA = (0x7FE00008, 0x7FE00009)

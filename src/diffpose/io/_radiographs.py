@@ -9,7 +9,7 @@ from pathlib import Path
 
 from ._cine import read_cine
 from ._dicom import read_dicom_file, read_dicom_series
-from ._frames import Radiographs, RadiographReadError
+from ._frames import RadiographReadError, Radiographs
 from ._stack import IMAGE_SUFFIXES, natural_key, read_image_stack
 from ._video import invert_radiographs, read_video
 

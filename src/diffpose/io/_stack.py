@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from ._frames import GeometryHints, LazyFrames, Radiographs, RadiographReadError
+from ._frames import GeometryHints, LazyFrames, RadiographReadError, Radiographs
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff")
 _LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)

@@ -29,11 +29,11 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from .._outputs import atomic_file
+from .._units import unit_scale_mm
 from ..geometry import Pose, RigidBody
 from ._cells import fail, fmt, is_number, numbers, read_rows, trim_trailing
 from ._points import _frame_rows, _indices
 from ._poses import pose_from_matrices, poses_dict
-from .._units import unit_scale_mm
 
 TRANSFORM_LABELS = ("R11", "R12", "R13", "01", "R21", "R22", "R23", "02", "R31", "R32", "R33",
                     "03", "TX", "TY", "TZ", "1")

@@ -14,11 +14,6 @@ the simulator's own parametrisation (`ImagingParams.image_intensifier`) converts
 `to_model()`.
 """
 
-from ._knee import BEAD_RADIUS_MM as BEAD_RADIUS_MM
-from ._knee import FEMUR_AXIS_HEIGHT_MM as FEMUR_AXIS_HEIGHT_MM
-from ._knee import KneeSequence as KneeSequence
-from ._knee import knee_flexion_sequence as knee_flexion_sequence
-from ._knee import knee_phantom as knee_phantom
 from ._anatomy import MU_PER_MM as MU_PER_MM
 from ._anatomy import Capsule as Capsule
 from ._anatomy import knee_anatomy as knee_anatomy
@@ -32,6 +27,16 @@ from ._cine import simulate_stylus_cine as simulate_stylus_cine
 from ._cine import stylus_sequence as stylus_sequence
 from ._hard_cases import simulate_edge_cases as simulate_edge_cases
 from ._imaging import ImagingParams as ImagingParams
+from ._knee import BEAD_RADIUS_MM as BEAD_RADIUS_MM
+from ._knee import FEMUR_AXIS_HEIGHT_MM as FEMUR_AXIS_HEIGHT_MM
+from ._knee import KneeSequence as KneeSequence
+from ._knee import knee_flexion_sequence as knee_flexion_sequence
+from ._knee import knee_phantom as knee_phantom
+from ._motion import MOTION_KINDS as MOTION_KINDS
+from ._motion import MotionCase as MotionCase
+from ._motion import motion_case as motion_case
+from ._motion import motion_library as motion_library
+from ._motion import noisy_pixels as noisy_pixels
 from ._phantoms import STYLUS_BALL_RADIUS_MM as STYLUS_BALL_RADIUS_MM
 from ._phantoms import STYLUS_TIP_RADIUS_MM as STYLUS_TIP_RADIUS_MM
 from ._phantoms import GridPhantom as GridPhantom
@@ -46,8 +51,3 @@ from ._radiograph import Renderer as Renderer
 from ._radiograph import render_frames as render_frames
 from ._scene import BeadTruth as BeadTruth
 from ._scene import SceneBody as SceneBody
-from ._motion import MOTION_KINDS as MOTION_KINDS
-from ._motion import MotionCase as MotionCase
-from ._motion import motion_case as motion_case
-from ._motion import motion_library as motion_library
-from ._motion import noisy_pixels as noisy_pixels

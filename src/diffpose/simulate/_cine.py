@@ -19,8 +19,16 @@ from ..geometry import Pose, RigidBody, XrayGeometry
 from ._anatomy import MU_PER_MM, knee_anatomy
 from ._imaging import ImagingParams
 from ._knee import KneeSequence, knee_flexion_sequence
-from ._phantoms import (GridPhantom, StylusPhantom, cage_scene, calibration_cage_phantom,
-                        cage_view_geometry, grid_phantom, skull_phantom, stylus_phantom)
+from ._phantoms import (
+    GridPhantom,
+    StylusPhantom,
+    cage_scene,
+    cage_view_geometry,
+    calibration_cage_phantom,
+    grid_phantom,
+    skull_phantom,
+    stylus_phantom,
+)
 from ._radiograph import render_frames
 from ._scene import BeadTruth, SceneBody, _geometry_np, _project
 
@@ -279,7 +287,8 @@ def stylus_sequence(fps: float = 15.0, num_targets: int = 5, dwell_s: float = 2.
     between them in `move_s` along minimum-jerk paths, while the pointer's direction (tilted
     ~30° from the beam, so that the whole stylus stays in the 20 cm field) and its
     roll change smoothly. (The pointer comes from the source side, 30° off the beam towards
-    +x; the cube never enters the skull.) Returns a [`StylusSequence`][diffpose.simulate.StylusSequence].
+    +x; the cube never enters the skull.) Returns a
+    [`StylusSequence`][diffpose.simulate.StylusSequence].
     """
     fn = "stylus_sequence"
     fps = float(fps) if isinstance(fps, numbers.Real) and not isinstance(fps, bool) else fps

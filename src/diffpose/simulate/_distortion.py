@@ -257,7 +257,9 @@ def as_distortion_map(distortion):
 
 def is_pixel_distortion_model(obj) -> bool:
     """A model the renderer accepts besides `IntensifierDistortion`: pixel-to-pixel `distort`
-    and `undistort`, `centre_px` and `radius_px` (like `diffpose.geometry.IntensifierDistortion`)."""
-    return (getattr(obj, "coordinates", None) == "pixels" and callable(getattr(obj, "distort", None))
+    and `undistort`, `centre_px` and `radius_px` (like
+    `diffpose.geometry.IntensifierDistortion`)."""
+    return (getattr(obj, "coordinates", None) == "pixels"
+            and callable(getattr(obj, "distort", None))
             and callable(getattr(obj, "undistort", None)) and hasattr(obj, "centre_px")
             and hasattr(obj, "radius_px"))

@@ -88,7 +88,8 @@ class StylusPhantom:
 
 
 def stylus_phantom() -> StylusPhantom:
-    """The thesis' stylus phantom (§2.2.3); see [`StylusPhantom`][diffpose.simulate.StylusPhantom]."""
+    """The thesis' stylus phantom (§2.2.3); see
+    [`StylusPhantom`][diffpose.simulate.StylusPhantom]."""
     h = STYLUS_CUBE_MM / 2.0
     balls = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0],
                       [-h, -h, 10.0]])

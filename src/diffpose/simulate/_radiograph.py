@@ -15,8 +15,9 @@ differentiated). Physics per frame, for every pixel of the detector:
    texture plus bone/soft-tissue capsules that move with the bodies).
 3. **Detector**: Gaussian PSF (`psf_sigma_px`, applied to the beads' ray samples before the
    pixels integrate them; the background is smooth), scatter / veiling glare (a fraction of
-   the primary blurred over ~17 mm), vignetting `1 − vignetting · (ρ/ρ_field)²`, circular field (outside:
-   a constant level), optional image-intensifier distortion (`IntensifierDistortion`).
+   the primary blurred over ~17 mm), vignetting `1 − vignetting · (ρ/ρ_field)²`, circular
+   field (outside: a constant level), optional image-intensifier distortion
+   (`IntensifierDistortion`).
 4. **Noise**: quantum noise with variance equal to the expected photon count (Poisson; drawn as
    a Gaussian with the Poisson variance where a pixel expects ≥ 30 photons, unless
    `exact_poisson`) plus Gaussian electronic noise.
@@ -58,6 +59,7 @@ from ._imaging import ImagingParams as ImagingParams
 from ._scene import BeadTruth as BeadTruth
 from ._scene import SceneBody as SceneBody
 from ._scene import _as_scene, _geometry_np, _pose_arrays, _project, _sub_exposure_poses
+
 # Patch half-sizes: every size up to 24 px (little wasted area for the common small beads),
 # coarser above (few large spheres).
 _BUCKETS = tuple(range(3, 25)) + (28, 32, 40, 48, 64, 80, 96, 128, 160, 192, 256)
