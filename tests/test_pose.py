@@ -104,3 +104,44 @@ def test_pose_jit_vmap():
     np.testing.assert_allclose(jax.jit(f)(w, t), f(w, t), atol=1e-12)
     np.testing.assert_allclose(jax.vmap(f)(w, t), np.stack([f(a, b) for a, b in zip(w, t)]),
                                atol=1e-12)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-7, 0.3, 2.5])
+def test_so3_left_jacobian_against_finite_differences(angle):
+    """`so3.left_jacobian_apply` (used by the solvers to map tangent perturbations) against
+    the definition `exp(φ + ε) = exp(J_l(φ) ε) exp(φ)`, by central differences, at and near
+    zero angle (its Taylor branch) and far from it."""
+    axis = np.array([0.3, -0.8, 0.52]) / np.linalg.norm([0.3, -0.8, 0.52])
+    phi = jnp.asarray(angle * axis)
+    r0 = np.asarray(_so3.matrix_from_rotvec(phi))
+    h = 1e-6
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = h
+        plus = np.asarray(_so3.matrix_from_rotvec(phi + e)) @ r0.T
+        minus = np.asarray(_so3.matrix_from_rotvec(phi - e)) @ r0.T
+        # the rotation vector of exp(phi ± e) exp(phi)^T, to first order ± J_l e
+        d = (np.asarray(_so3.rotvec_from_matrix(plus)) -
+             np.asarray(_so3.rotvec_from_matrix(minus))) / (2 * h)
+        np.testing.assert_allclose(np.asarray(_so3.left_jacobian_apply(phi, jnp.eye(3)[k])),
+                                   d, atol=1e-7)
+
+
+def test_so3_component_forms_equal_array_forms():
+    """The component ("entries") forms the solvers' and the posterior's kernels use are the
+    array forms' values, also in the Taylor branches (tiny angles) and for q and -q."""
+    rng = np.random.default_rng(5)
+    v = np.concatenate([rng.normal(size=(20, 3)), 1e-7 * rng.normal(size=(5, 3))])
+    q = np.asarray(_so3.quat_from_rotvec(v))
+    q_e = np.stack(_so3.quat_from_rotvec_entries(v[:, 0], v[:, 1], v[:, 2]), -1)
+    np.testing.assert_allclose(q_e, q, rtol=0, atol=1e-15)
+    for sign in (1.0, -1.0):
+        r_e = np.stack(_so3.rotvec_from_quat_entries(tuple(sign * q[:, k] for k in range(4))),
+                       -1)
+        np.testing.assert_allclose(r_e, v, rtol=1e-12, atol=1e-15)
+    m_e = np.array([[np.asarray(x) for x in row] for row in _so3.rotation_entries(q.T)])
+    np.testing.assert_allclose(np.moveaxis(m_e, -1, 0), Rotation.from_rotvec(v).as_matrix(),
+                               atol=1e-14)
+    ab = np.stack(_so3.quat_multiply_entries(tuple(q[:, k] for k in range(4)),
+                                             tuple(q[::-1, k] for k in range(4))), -1)
+    np.testing.assert_allclose(ab, np.asarray(_so3.quat_multiply(q, q[::-1])), atol=1e-15)

@@ -52,7 +52,7 @@ def _pose_arrays(pose, name: str, fn: str):
 
 
 # Host-side quaternion algebra in NumPy (scalar-first, as `Pose.quaternion_wxyz`): the same
-# maths as `geometry._so3`, kept here so that a comparison costs no JAX compilation per
+# maths as `geometry.so3`, kept here so that a comparison costs no JAX compilation per
 # sequence length (the statistics are host-side anyway; tests check it against `Pose`).
 def _qmul(a, b):
     aw, ax, ay, az = np.moveaxis(a, -1, 0)

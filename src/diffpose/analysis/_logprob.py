@@ -11,43 +11,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..calibrate import BASE_NAMES, Reference
-from ..estimate import rotation_entries, usum
+from ..estimate import MIN_DEPTH_MM, usum
 from ..geometry import Pose
-
-MIN_DEPTH_MM = 1e-3
+from ..geometry.so3 import quat_from_rotvec_entries as _q_from_rotvec
+from ..geometry.so3 import quat_multiply_entries as _q_mul
+from ..geometry.so3 import rotation_entries
+from ..geometry.so3 import rotvec_from_quat_entries as _rotvec_from_q
 
 
 # Written as scalar-component arithmetic on `(n,)` marker arrays with unrolled sums, like the
 # solvers' `_camera.py`: XLA's CPU backend runs reductions and matrix products over tiny axes
 # far slower than the same sums as elementwise additions, and per call this function is only
 # a few microseconds of arithmetic next to emcee's own cost.
-def _q_from_rotvec(v0, v1, v2):
-    th2 = v0 * v0 + v1 * v1 + v2 * v2
-    small = th2 < 1e-10
-    th = jnp.sqrt(jnp.where(small, 1.0, th2))
-    s = jnp.where(small, 0.5 - th2 / 48.0, jnp.sin(0.5 * th) / th)
-    c = jnp.where(small, 1.0 - th2 / 8.0, jnp.cos(0.5 * th))
-    return c, s * v0, s * v1, s * v2
-
-
-def _q_mul(a, b):
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
-
-
-def _rotvec_from_q(q):
-    sign = jnp.where(q[0] < 0, -1.0, 1.0)
-    w, x, y, z = (sign * c for c in q)
-    n2 = x * x + y * y + z * z
-    small = n2 < 1e-10
-    n = jnp.sqrt(jnp.where(small, 1.0, n2))
-    ws = jnp.where(small, w, 1.0)
-    k = jnp.where(small, 2.0 / ws - (2.0 / 3.0) * n2 / ws**3, 2.0 * jnp.arctan2(n, w) / n)
-    return k * x, k * y, k * z
-
-
 def _whiten(low_inv, d):
     """`L⁻¹ d` for a constant matrix and a list of scalars, unrolled."""
     k = len(d)

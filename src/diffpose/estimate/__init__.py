@@ -10,7 +10,6 @@ from ._camera import (
     Camera,
     gauss_newton,
     linearise,
-    rotation_entries,
     usum,
 )
 from ._fit import DETECTOR_DOF_NAMES

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from ..geometry import Pose, XrayGeometry
+from ..geometry.so3 import rotation_entries
 
 MIN_DEPTH_MM = 1e-3
 BEHIND_PENALTY_PX = 1e4
@@ -49,16 +50,6 @@ class Camera(eqx.Module):
     def handedness(self) -> jnp.ndarray:
         """det(frame): +1 when u × v is the detector normal, -1 when it is minus the normal."""
         return jnp.linalg.det(self.frame)
-
-
-def rotation_entries(q):
-    """The 3×3 rotation of a unit quaternion as nested lists of scalars."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    return [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
 
 
 class Linearisation(eqx.Module):

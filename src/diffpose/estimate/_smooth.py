@@ -33,7 +33,7 @@ from ..geometry import so3 as _so3
 from ._banded import BandedSequenceSolver, band_from_jacobian, batched_gram, factor_least_squares
 from ._camera import Camera, linearise
 from ._fit import PoseFit
-from ._solve import _left_jacobian_apply, chi2_quantile, padded_length, solve_sequence
+from ._solve import chi2_quantile, padded_length, solve_sequence
 from ._status import Status
 from ._strength import select_strength
 from ._validate import as_float_array
@@ -764,7 +764,7 @@ def _finish(fit: PoseFit, centroid, sigma, h_unit) -> PoseFit:
 def _tangent_covariance(y, cov_y):
     """Marginal covariances of the increments `y` mapped to the left-perturbation tangent of
     the poses `base.retract(y)` (the `PoseFit` convention) by the left Jacobian."""
-    jl = jax.vmap(lambda phi: jax.vmap(lambda e: _left_jacobian_apply(phi, e), out_axes=1)(
+    jl = jax.vmap(lambda phi: jax.vmap(lambda e: _so3.left_jacobian_apply(phi, e), out_axes=1)(
         jnp.eye(3, dtype=phi.dtype)))(y[:, :3])
     big = jnp.zeros(y.shape[:1] + (6, 6), y.dtype).at[:, :3, :3].set(jl).at[:, 3:, 3:].set(
         jnp.eye(3, dtype=y.dtype))

@@ -26,6 +26,7 @@ import optimistix as optx
 from jax.custom_derivatives import SymbolicZero
 
 from ..geometry import Pose, RigidBody, XrayGeometry
+from ..geometry.so3 import left_jacobian_apply
 from ._camera import Camera, gauss_newton, linearise, spd_inverse_lists, usum
 from ._fit import PoseFit
 from ._init import body_axes, is_collinear, mirror_pose, sop_hypotheses, weighted_spread
@@ -65,18 +66,6 @@ def _residual_plain(y, args):
     return linearise(start.retract(y), markers, pixels, weights, cam).residuals()
 
 
-def _left_jacobian_apply(phi, v):
-    """`J_l(φ) v` for the left Jacobian of SO(3): `exp(φ + ε) = exp(J_l(φ) ε) exp(φ)`."""
-    th2 = phi[0] ** 2 + phi[1] ** 2 + phi[2] ** 2
-    small = th2 < 1e-8
-    th2s = jnp.where(small, 1.0, th2)
-    th = jnp.sqrt(th2s)
-    a = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
-    b = jnp.where(small, 1.0 / 6.0 - th2 / 120.0, (th - jnp.sin(th)) / (th2s * th))
-    pv = jnp.cross(phi, v)
-    return v + a * pv + b * jnp.cross(phi, pv)
-
-
 @jax.custom_jvp
 def _optx_residual(y, args):
     """The residual optimistix minimises: reprojection residuals at `start.retract(y)`.
@@ -97,7 +86,7 @@ def _optx_residual_jvp(primals, tangents):
     out = lin.residuals()
     t_out = jnp.zeros_like(out)
     if not isinstance(ty, SymbolicZero):
-        d = jnp.concatenate([_left_jacobian_apply(y[:3], ty[:3]), ty[3:]])
+        d = jnp.concatenate([left_jacobian_apply(y[:3], ty[:3]), ty[3:]])
         du = sum(lin.ju[a] * d[a] for a in range(6))
         dv = sum(lin.jv[a] * d[a] for a in range(6))
         t_out = t_out + jnp.stack([du, dv], axis=-1)

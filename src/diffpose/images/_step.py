@@ -16,8 +16,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..estimate import Camera, gauss_newton, linearise, rotation_entries
+from ..estimate import Camera, gauss_newton, linearise
 from ..geometry import Pose, XrayGeometry
+from ..geometry.so3 import rotation_entries
 
 
 @functools.partial(jax.jit, static_argnames=("steps",))

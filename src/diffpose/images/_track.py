@@ -321,6 +321,9 @@ def _read_frame(frames, i, shape):
     return img, ""
 
 
+# Host-side rotation helpers for the per-frame decisions of the tracking loop (one 3 × 3 at a
+# time in Python): the same maths as `geometry.so3`, in NumPy because an eager JAX call costs
+# tens of microseconds of dispatch per operation, more than the arithmetic itself.
 def _quat_from_matrix(r):
     """Unit quaternion (w, x, y, z) of a rotation matrix (NumPy, Shepperd's method)."""
     tr = np.trace(r)
