@@ -211,7 +211,7 @@ def test_static_body_converges(knee):
 
 
 def test_noise_autocorrelation_matches_the_direct_sums():
-    from diffpose.estimate._smooth import _noise_autocorrelation
+    from diffpose.estimate._smooth_covariance import _noise_autocorrelation
 
     rng = np.random.default_rng(4)
     r = rng.normal(size=(300, 5, 2))
@@ -230,7 +230,7 @@ def test_noise_autocorrelation_matches_the_direct_sums():
 def test_band_powers_add_up_to_the_mean_square():
     """Parseval: the frequency bands of `_band_powers` partition the mean square of the series
     over the frames `ok` (zero elsewhere), per DOF and per probe."""
-    from diffpose.estimate._smooth import _band_powers
+    from diffpose.estimate._smooth_covariance import _band_powers
 
     rng = np.random.default_rng(5)
     x = rng.normal(size=(3, 200, 6)) * np.arange(1, 7)
