@@ -318,7 +318,7 @@ def test_track_starts_by_itself_on_a_knee_cine():
 def test_nearest_blob_map_matches_brute_force():
     """`_owner_map` (the fourth-bead lookup): every pixel's nearest blob, also for blobs
     outside the image (undistorted centroids can be) and with invalid blobs left out."""
-    from diffpose.images._find import _owner_map
+    from diffpose.images._hypotheses import _owner_map
 
     rng = np.random.default_rng(0)
     ideal = np.concatenate([rng.uniform(0, 300, (40, 2)), [[-30.0, 50.0], [340.0, 310.0]]])
