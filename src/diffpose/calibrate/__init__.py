@@ -34,8 +34,8 @@ from ._intensifier import undistortion_maps as undistortion_maps
 # leaves them out).
 from ._joint import GROUPS
 from ._joint import GeometryPrior as GeometryPrior
-from ._joint import JointFit as JointFit
 from ._joint import refine_jointly as refine_jointly
+from ._joint_result import JointFit as JointFit
 from ._mayacam import BrownConradyPixels as BrownConradyPixels
 from ._mayacam import geometry_from_camera_matrix as geometry_from_camera_matrix
 from ._mayacam import geometry_to_camera_matrix as geometry_to_camera_matrix
