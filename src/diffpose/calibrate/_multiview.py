@@ -34,12 +34,8 @@ import optimistix as optx
 
 from ..geometry import BrownConrady, IntensifierDistortion, Pose, XrayGeometry
 from ._linear import geometry_from_parts
-from ._zhang import (
-    extrinsics_from_homography,
-    intrinsics_from_homographies,
-    plane_homographies,
-    radial_from_views,
-)
+from ._multiview_result import MultiViewCalibration
+from ._multiview_start import _plane, _pnp_start, _zhang_start
 
 MAD_TO_SIGMA = 1.4826
 PLANAR_TOLERANCE = 1e-6
@@ -50,159 +46,6 @@ GROUPS = {"focal": ("focal_u_px", "focal_v_px"),
           "centre": ("centre_u_px", "centre_v_px")}
 
 
-class MultiViewCalibration(eqx.Module):
-    """The result of [`refine_calibration`][diffpose.calibrate.refine_calibration].
-
-    Views are indexed `0…V-1` and points `0…N-1` within a view (ragged views are padded; padded
-    points are neither visible nor used).
-
-    - `geometry`: the refined `XrayGeometry` (extrinsics held, see the module notes; for an
-      optical camera the source is the camera centre and `sid_mm = fu du`).
-    - `distortion`: the fitted distortion model (same class and structure as the start), or None.
-    - `poses`: batched `Pose (V,)`, world-from-target of each view (target units, mm).
-    - `initial_geometry`, `initial_distortion`: the starting point (Zhang's closed form or the
-      given geometry).
-    - `residuals_px (V, N, 2)`: predicted minus observed (distorted) pixels; NaN where unseen.
-    - `visible`, `used`, `outliers (V, N)`: seen; entered the final fit; residual distance above
-      `outlier_threshold_px = max(5 σ_rob, 3 σ̂)` with `σ_rob = 1.4826 MAD` of the residual
-      components (a duplicated or swapped marker shows up here).
-    - `rms_px`: RMS residual distance over the used points; `sigma_px`: `σ̂ = sqrt(Σr² / (2N −
-      p))`, the centroid noise per image axis implied, with `p` all optimised parameters
-      (intrinsics, distortion and `6V` pose parameters).
-    - `covariance (P, P)`: `σ̂² (JᵀJ)⁻¹` restricted to the intrinsic and distortion parameters
-      `parameter_names` (marginal over the poses; rows and columns of fixed parameters are 0;
-      with `aspect` fixed, `focal_v_px` moves with `focal_u_px`).
-    - `pose_covariance (V, 6, 6)`: marginal covariance of each view's pose increment
-      `(δω world-frame rotation vector, δt)`, as `Pose.retract`.
-    - `converged`, `num_steps`, `in_front` (every seen point in front of the source).
-    """
-
-    geometry: XrayGeometry
-    distortion: object
-    poses: Pose
-    initial_geometry: XrayGeometry
-    initial_distortion: object
-    residuals_px: jnp.ndarray
-    visible: jnp.ndarray
-    used: jnp.ndarray
-    outliers: jnp.ndarray
-    outlier_threshold_px: jnp.ndarray
-    rms_px: jnp.ndarray
-    sigma_px: jnp.ndarray
-    covariance: jnp.ndarray
-    pose_covariance: jnp.ndarray
-    converged: jnp.ndarray
-    num_steps: jnp.ndarray
-    in_front: jnp.ndarray
-    parameter_names: tuple[str, ...] = eqx.field(static=True)
-    optimised: tuple[bool, ...] = eqx.field(static=True)
-    aspect_fixed: bool = eqx.field(static=True, default=False)
-    pixel_spacing_known: bool = eqx.field(static=True, default=True)
-
-    @property
-    def num_views(self) -> int:
-        return int(self.residuals_px.shape[0])
-
-    @property
-    def values(self) -> dict[str, float]:
-        """Fitted intrinsic and distortion parameters by name."""
-        g = self.geometry
-        vals = list(np.asarray(g.focal_length_px(), np.float64)) + \
-            list(np.asarray(g.principal_point_px, np.float64))
-        if self.distortion is not None:
-            vals += list(np.asarray(self.distortion.to_vector(), np.float64))
-        return dict(zip(self.parameter_names, (float(v) for v in vals), strict=True))
-
-    @property
-    def standard_errors(self) -> dict[str, float]:
-        """One standard error per parameter name (0 for fixed ones)."""
-        se = np.sqrt(np.clip(np.diag(np.asarray(self.covariance, np.float64)), 0, None))
-        return dict(zip(self.parameter_names, (float(v) for v in se), strict=True))
-
-    @property
-    def residual_distance_px(self) -> jnp.ndarray:
-        return jnp.sqrt(jnp.sum(self.residuals_px**2, axis=-1))
-
-    def per_view_rms_px(self) -> np.ndarray:
-        """RMS residual distance of each view's used points `(V,)`."""
-        d2 = np.sum(np.asarray(self.residuals_px, np.float64) ** 2, axis=-1)
-        u = np.asarray(self.used)
-        return np.sqrt(np.sum(np.where(u, d2, 0.0), axis=1) / np.maximum(u.sum(axis=1), 1))
-
-    def in_target_frame(self, view: int) -> tuple[XrayGeometry, Pose]:
-        """The geometry and all poses re-expressed with view `view`'s target as the world frame.
-
-        E.g. a cage imaged in several views: `geometry, poses = cal.in_target_frame(0)` gives the
-        X-ray geometry in the cage frame of view 0 (where `poses[0]` is the identity), ready for
-        `solve_pose` with bodies measured in that frame. Projections are unchanged.
-        """
-        k = int(view)
-        if not 0 <= k < self.num_views:
-            raise ValueError(f"in_target_frame: view must be in 0..{self.num_views - 1}; got "
-                             f"{view!r}.")
-        inv = self.poses[k].inverse()
-        r = np.asarray(inv.rotation_matrix(), np.float64)
-        g = self.geometry
-        moved = XrayGeometry(np.asarray(inv.apply(g.source_mm)),
-                             np.asarray(inv.apply(g.detector_origin_mm)),
-                             r @ np.asarray(g.detector_u), r @ np.asarray(g.detector_v),
-                             np.asarray(g.pixel_spacing_mm), g.shape)
-        batch = Pose(jnp.broadcast_to(inv.quaternion_wxyz, (self.num_views, 4)),
-                     jnp.broadcast_to(inv.translation_mm, (self.num_views, 3)))
-        return moved, batch.compose(self.poses)
-
-    def camera_matrix(self) -> np.ndarray:
-        """OpenCV's `K (3,3)`: `[[fu, 0, u0], [0, fv, v0], [0, 0, 1]]`, pixels."""
-        v = self.values
-        return np.array([[v["focal_u_px"], 0.0, v["principal_point_u_px"]],
-                         [0.0, v["focal_v_px"], v["principal_point_v_px"]], [0.0, 0.0, 1.0]])
-
-    def report(self) -> str:
-        """A readable summary: parameters ± one standard error, RMS, per-view RMS, outliers."""
-        vals, se = self.values, self.standard_errors
-        used = np.asarray(self.used)
-        p = sum(self.optimised) - (1 if self.aspect_fixed and self.optimised[0] else 0) + \
-            6 * self.num_views
-        lines = [
-            ("diffpose multi-view calibration (pixels (u, v), top-left pixel centre at (0, 0); "
-             "distortion: " + ("none" if self.distortion is None else
-                               f"{type(self.distortion).__name__}, "
-                               f"{self.distortion.coordinates} coordinates") + ")"),
-            f"  views             {self.num_views}, {int(used.sum())} points used of "
-            f"{int(np.asarray(self.visible).sum())} seen",
-            (f"  solver            {'converged' if bool(self.converged) else 'NOT CONVERGED'} "
-             f"in {int(self.num_steps)} Levenberg-Marquardt steps"),
-            (f"  RMS residual      {float(self.rms_px):.4g} px  (sigma = "
-             f"{float(self.sigma_px):.4g} px per axis, {2 * int(used.sum()) - p} degrees of "
-             "freedom)"),
-        ]
-        for name, opt in zip(self.parameter_names, self.optimised, strict=True):
-            tag = f"+/- {se[name]:.3g}" if opt else "(fixed)"
-            if name == "focal_v_px" and self.aspect_fixed and opt:
-                tag += " (aspect fixed)"
-            lines.append(f"  {name:<18}{vals[name]:.6g} {tag}")
-        g = self.geometry
-        lines.append(f"  SID               {float(g.sid_mm):.6g} mm with pixel spacing "
-                     f"({', '.join(f'{x:.6g}' for x in np.asarray(g.pixel_spacing_mm))}) mm"
-                     + ("" if self.pixel_spacing_known else " (nominal: du as given, so SID is "
-                        "fu in units of du)"))
-        pv = self.per_view_rms_px()
-        lines.append("  per-view RMS px   " + ", ".join(f"{x:.3g}" for x in pv))
-        out = np.argwhere(np.asarray(self.outliers))
-        dist = np.asarray(self.residual_distance_px, np.float64)
-        thr = float(self.outlier_threshold_px)
-        if len(out):
-            items = ", ".join(f"view {i} point {j} ({dist[i, j]:.3g} px"
-                              f"{'' if used[i, j] else ', rejected'})" for i, j in out[:20])
-            more = f" and {len(out) - 20} more" if len(out) > 20 else ""
-            lines.append(f"  outliers          {len(out)} above {thr:.3g} px: {items}{more} "
-                         "(duplicated or swapped markers?)")
-        else:
-            lines.append(f"  outliers          none above {thr:.3g} px")
-        return "\n".join(lines)
-
-
-# --- inputs --------------------------------------------------------------------------------------
 def _views(targets, observations, mask):
     """Padded `(V, N, 3)` targets, `(V, N, 2)` pixels and `(V, N)` visibility."""
     if isinstance(observations, (list, tuple)):
@@ -269,17 +112,6 @@ def _views(targets, observations, mask):
                              f"at least {MIN_POINTS_PER_VIEW} to fix its target pose (drop the "
                              "view).")
     return pts, px, vis
-
-
-def _plane(points):
-    """`(centroid, axes (3,3) rows e1 e2 n, right-handed, thickness ratio)` of points `(k,3)`."""
-    c = points.mean(axis=0)
-    _, sv, vt = np.linalg.svd(points - c, full_matrices=False)
-    axes = vt.copy()
-    if np.linalg.det(axes) < 0:
-        axes[2] = -axes[2]
-    ratio = sv[2] / sv[0] if sv[0] > 0 else 0.0
-    return c, axes, ratio
 
 
 def _names(distortion):
@@ -385,69 +217,6 @@ def _linearise(y, pb: _Problem):
     theta, poses, dist = _unpack(y, pb)
     uv, valid = _predict(theta, poses, dist, pb)
     return res, jac, uv, valid, theta, poses
-
-
-# --- initialisation -----------------------------------------------------------------------------
-def _undistorted(px, vis, k, dist):
-    """Pixels with the starting distortion removed (ideal pinhole pixels)."""
-    if dist is None:
-        return px
-    f, pp = np.array([k[0, 0], k[1, 1]]), np.array([k[0, 2], k[1, 2]])
-    out = np.asarray(dist.undistort_pixels(jnp.asarray(px), f, pp), np.float64)
-    return np.where(np.isfinite(out), out, px)
-
-
-def _zhang_start(pts, px, vis, shape, distortion, fit_radial):
-    """Camera matrix, camera-from-target poses and the distortion start for planar views."""
-    planes, uvs, frames = [], [], []
-    for i in range(len(pts)):
-        p = pts[i][vis[i]]
-        c, axes, _ = _plane(p)
-        planes.append((p - c) @ axes[:2].T)
-        uvs.append(px[i][vis[i]])
-        frames.append((c, axes))
-    hs, conds = plane_homographies(planes, uvs)
-    for i, c in enumerate(conds):
-        if c < 1e-10 or not np.all(np.isfinite(hs[i])):
-            raise ValueError(f"refine_calibration: the seen points of view {i} do not determine a "
-                             "homography (collinear points); drop the view or mark more points.")
-    k = intrinsics_from_homographies(hs, shape)
-    centred = False
-    if k is None:
-        k = intrinsics_from_homographies(hs, shape, fixed_principal_point=True)
-        centred = True
-    if k is None or not np.all(np.isfinite(k)):
-        raise ValueError("refine_calibration: the planar views do not determine the focal length "
-                         "(the target planes are all parallel to the image, or the homographies "
-                         "are inconsistent); add views with the target tilted by 10-45 degrees.")
-    cam_poses = []
-    for (c, axes), h in zip(frames, hs, strict=True):
-        rp, tp = extrinsics_from_homography(k, h)
-        r = rp @ axes
-        cam_poses.append((r, tp - r @ c, rp, tp))
-    dist = distortion
-    if fit_radial and isinstance(distortion, BrownConrady):
-        k12 = radial_from_views(k, planes, uvs, [(rp, tp) for *_, rp, tp in cam_poses])
-        dist = distortion.with_vector(distortion.to_vector().at[0].set(k12[0]).at[1].set(k12[1]))
-    return k, [(r, t) for r, t, *_ in cam_poses], dist, centred
-
-
-def _pnp_start(pts, px, vis, k, distortion):
-    import cv2
-
-    und = _undistorted(px, vis, k, distortion)
-    poses = []
-    for i in range(len(pts)):
-        obj = np.ascontiguousarray(pts[i][vis[i]], np.float64)
-        img = np.ascontiguousarray(und[i][vis[i]], np.float64)
-        ok, rvec, tvec = cv2.solvePnP(obj, img, k, None, flags=cv2.SOLVEPNP_SQPNP)
-        if not ok:
-            raise ValueError(f"refine_calibration: no starting pose found for view {i}.")
-        ok, rvec, tvec = cv2.solvePnP(obj, img, k, None, rvec, tvec, useExtrinsicGuess=True,
-                                      flags=cv2.SOLVEPNP_ITERATIVE)
-        r, _ = cv2.Rodrigues(rvec)
-        poses.append((r, tvec.ravel()))
-    return poses
 
 
 def _outliers(dist, comps, used, sigma):
