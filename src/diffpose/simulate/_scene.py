@@ -10,10 +10,9 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 
-import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import Pose, RigidBody, XrayGeometry, so3
+from ..geometry import Pose, RigidBody, XrayGeometry
 from ._anatomy import Capsule, knee_anatomy
 from ._imaging import ImagingParams
 from ._knee import KneeSequence
@@ -106,14 +105,29 @@ class BeadTruth:
     overlapped: np.ndarray
 
 
+# NumPy SO(3) exp/log for the renderer's sub-exposure poses: the same maths as
+# `geometry.so3`, kept on the host because eager JAX calls compile their small operations
+# for every new sequence length (measured: ~1.5 s per length, against ~0.1 ms here).
 def _so3_exp(w: np.ndarray) -> np.ndarray:
-    """Rotation matrices `(…,3,3)` of rotation vectors `w (…,3)` (`geometry.so3`, on NumPy)."""
-    return np.asarray(so3.matrix_from_rotvec(jnp.asarray(w, jnp.float64)))
+    th = np.linalg.norm(w, axis=-1)[..., None, None]
+    k = np.zeros(w.shape[:-1] + (3, 3))
+    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    k[..., 1, 0], k[..., 2, 0], k[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    small = th < 1e-8
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th ** 2 / 6.0, np.sin(ths) / ths)
+    b = np.where(small, 0.5 - th ** 2 / 24.0, (1.0 - np.cos(ths)) / ths ** 2)
+    return np.eye(3) + a * k + b * (k @ k)
 
 
 def _so3_log(r: np.ndarray) -> np.ndarray:
-    """Rotation vectors `(…,3)` of rotation matrices `r (…,3,3)` (`geometry.so3`, on NumPy)."""
-    return np.asarray(so3.rotvec_from_matrix(jnp.asarray(r, jnp.float64)))
+    cos = np.clip((np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    th = np.arccos(cos)
+    v = np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0],
+                  r[..., 1, 0] - r[..., 0, 1]], -1)
+    small = th < 1e-6
+    scale = np.where(small, 0.5 + th ** 2 / 12.0, th / (2.0 * np.sin(np.where(small, 1.0, th))))
+    return scale[..., None] * v
 
 
 def _geometry_np(geometry: XrayGeometry) -> dict:
