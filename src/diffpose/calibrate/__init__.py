@@ -10,6 +10,9 @@ correction from a bead grid
 ([`fit_intensifier_distortion`][diffpose.calibrate.fit_intensifier_distortion]).
 """
 
+# Names imported as `name as name` are the public API; the plain imports (the geometry's
+# parameter vector θ about a reference, the joint refinement's parameter groups) are for
+# `analysis` only, left out of the API reference.
 from ._cage import CalibrationCage as CalibrationCage
 from ._calibrate import calibrate_cage as calibrate_cage
 from ._dlt import dlt_project as dlt_project
@@ -27,11 +30,6 @@ from ._intensifier import fit_intensifier_from_image as fit_intensifier_from_ima
 from ._intensifier import undistort_image as undistort_image
 from ._intensifier import undistort_points as undistort_points
 from ._intensifier import undistortion_maps as undistortion_maps
-
-# Used by `analysis` (calibration propagation and posteriors over the geometry): the
-# geometry's parameter vector θ about a reference, and the parameter groups of the joint
-# refinement. Not part of the user-facing API (plain imports, so that the API reference
-# leaves them out).
 from ._joint import GROUPS
 from ._joint import GeometryPrior as GeometryPrior
 from ._joint import refine_jointly as refine_jointly

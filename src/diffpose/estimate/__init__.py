@@ -1,9 +1,9 @@
 """Estimation: residuals, initialisation, pose solvers, statuses and information."""
 
-# Used by the other packages (calibrate, analysis, images): the projection kernel with its
-# analytic Jacobian, the safeguarded Gauss-Newton step, argument checks and the chi-square
-# test. Not part of the user-facing API (plain imports, so that the API reference leaves
-# them out; not re-exported by `diffpose`).
+# Names imported as `name as name` are the public API; the plain imports are for the other
+# packages only (calibrate, analysis, images: the projection kernel with its analytic
+# Jacobian, the safeguarded Gauss-Newton step, argument checks, the chi-square test), left out
+# of the API reference and of `diffpose`.
 from ._camera import (
     BEHIND_PENALTY_PX,
     MIN_DEPTH_MM,

@@ -5,17 +5,16 @@ trial files of XMALab, DeepXROMM / DeepLabCut and Autoscoper (points, poses, ref
 Host-side NumPy code (pydicom, pillow); nothing here is traced by JAX.
 """
 
+# Names imported as `name as name` are the public API; the plain imports are for the
+# application layer (the command line's CSV tables: bodies, first-frame clicks, tracks, marker
+# layouts, and two cell-level readers: `csv_rows` skips `#` comment lines and reports an
+# unreadable file as ValueError, `read_csv_rows` keeps every non-blank line and raises
+# FileNotFoundError; one CSV layer is open work, issue 14), left out of the API reference.
 from ..calibrate import read_mayacam as read_mayacam
 from ..calibrate import write_mayacam as write_mayacam
 from ._autoscoper import read_tra as read_tra
 from ._autoscoper import write_autoscoper_trial as write_autoscoper_trial
 from ._autoscoper import write_tra as write_tra
-
-# The CSV tables of the command line (bodies, first-frame clicks, tracks, marker layouts) and
-# the cell-level readers the application layer parses its own tables with. Two readers remain
-# (`csv_rows` skips `#` comment lines and reports an unreadable file as ValueError;
-# `read_csv_rows` keeps every non-blank line and raises FileNotFoundError): one CSV layer is
-# open work (issue 14).
 from ._cells import read_rows as read_csv_rows
 from ._cine import read_cine as read_cine
 from ._dicom_write import TRANSFER_SYNTAXES as TRANSFER_SYNTAXES
