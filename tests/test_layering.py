@@ -13,6 +13,7 @@ all: they import nothing from the packages.
 
 import ast
 import pathlib
+import sys
 
 import pytest
 
@@ -110,7 +111,7 @@ def test_the_checker_sees_a_private_import(tmp_path, monkeypatch):
                                "from diffpose.estimate import solve_pose\n"
                                "from .. import pipeline\n"
                                "from diffpose import simulate\n")
-    monkeypatch.setattr(__import__(__name__), "ROOT", tmp_path / "diffpose")
+    monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path / "diffpose")
     bad = _violations()
     assert len(bad) == 4, bad
     assert any("private module diffpose.estimate._camera" in b for b in bad)
