@@ -15,7 +15,7 @@ from diffpose.simulate import (
     knee_flexion_sequence,
     render_frames,
 )
-from diffpose.simulate._distortion import IntensifierDistortion
+from diffpose.simulate._distortion import DistortionMap, typical_intensifier
 
 GEOM = dp.XrayGeometry.from_sid(1100.0, 0.2, (200, 240))
 # Noise-free-friendly settings: flat background, no scatter, no PSF, no motion.
@@ -189,25 +189,34 @@ def test_circular_field_and_vignetting():
 # --- distortion --------------------------------------------------------------------------------
 
 def test_distortion_round_trip_and_maps():
-    dist = IntensifierDistortion.typical((200, 240), k1=0.05, k2=0.01, s_rad=0.02)
+    model = typical_intensifier((200, 240), k1=0.05, k2=0.01, s_rad=0.02)
+    assert isinstance(model, dp.IntensifierDistortion)
+    dist = DistortionMap(model)
+    np.testing.assert_allclose(dist.stretch, 1.06, atol=1e-9)  # 1 + k1 + k2 at the radius
+    assert not dist.is_identity
     rng = np.random.default_rng(0)
     p = rng.uniform([0, 0], [240, 200], (500, 2))
     q = dist.distort(p)
+    assert isinstance(q, np.ndarray)
+    np.testing.assert_allclose(q, np.asarray(model.distort(p)), atol=1e-12)
     np.testing.assert_allclose(dist.undistort(q), p, atol=1e-8)
     # Pincushion pushes points outwards; S-distortion turns them.
     c = np.array(dist.centre_px)
     assert np.all(np.linalg.norm(q - c, axis=1) >= np.linalg.norm(p - c, axis=1) - 1e-12)
     mu, mv = dist.remap_maps((200, 240))
-    assert mu.shape == (200, 240) and mu.dtype == np.float32
+    assert mu.shape == (200, 240) and mu.dtype == np.float32 and not mu.flags.writeable
+    assert dist.remap_maps((200, 240))[0] is mu  # cached per shape
     iq = np.array([[10, 20], [150, 100], [239, 199]])
     ideal = np.stack([mu[iq[:, 1], iq[:, 0]], mv[iq[:, 1], iq[:, 0]]], 1)
     np.testing.assert_allclose(dist.distort(ideal.astype(np.float64)), iq, atol=1e-3)
     with pytest.raises(ValueError, match="radius_px"):
-        IntensifierDistortion((0, 0), -1.0)
+        dp.IntensifierDistortion((0, 0), -1.0)
+    with pytest.raises(ValueError, match="shape"):
+        typical_intensifier((0, 10))
 
 
 def test_distorted_bead_lands_on_distorted_truth():
-    dist = IntensifierDistortion.typical((200, 240), k1=0.06, s_rad=0.03)
+    dist = typical_intensifier((200, 240), k1=0.06, s_rad=0.03)
     params = dataclasses.replace(CLEAN, distortion=dist)
     uv = (200.3, 40.8)
     r = Renderer(GEOM, [single_bead(uv)], params)
@@ -413,20 +422,45 @@ from hypothesis import strategies as st  # noqa: E402
        seed=st.integers(0, 2 ** 16))
 def test_distortion_round_trip_property(k1, k2, s, seed):
     # points within the normalising radius, where the model is monotonic for these ranges
-    dist = IntensifierDistortion((255.5, 191.5), 256.0, k1, k2, s)
+    model = dp.IntensifierDistortion((255.5, 191.5), 256.0, k=(k1, k2), s=(0.0, s))
+    dist = DistortionMap(model)
     rng = np.random.default_rng(seed)
     ang, rad = rng.uniform(0, 2 * np.pi, 64), 230.0 * np.sqrt(rng.uniform(0, 1, 64))
     p = np.array(dist.centre_px) + rad[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
     np.testing.assert_allclose(dist.undistort(dist.distort(p)), p, atol=1e-7)
     np.testing.assert_allclose(dist.distort(dist.undistort(p)), p, atol=1e-7)
+    # the renderer's fixed-point inverse agrees with the model's own Newton inverse
+    np.testing.assert_allclose(dist.undistort(p), np.asarray(model.undistort(p)), atol=1e-7)
 
 
-def test_calibration_distortion_model_renders_the_same():
-    # The renderer accepts the calibration's model (diffpose.geometry.IntensifierDistortion);
-    # `to_model` gives the same map, so both render the same frame and truth.
-    mine = IntensifierDistortion.typical((200, 240), k1=0.05, k2=0.01, s_rad=0.03)
-    model = mine.to_model()
-    assert isinstance(model, dp.IntensifierDistortion)
+class _NumpyIntensifier:
+    """A user's own pixel-to-pixel model (NumPy, not a diffpose class): pincushion `k1`, `k2`
+    and S-distortion `θ = s ρ²` about `centre_px`, normalised by `radius_px`."""
+
+    coordinates = "pixels"
+
+    def __init__(self, centre_px, radius_px, k1, k2, s):
+        self.centre_px, self.radius_px = np.asarray(centre_px, float), float(radius_px)
+        self.k1, self.k2, self.s = k1, k2, s
+
+    def distort(self, px):
+        d = np.asarray(px, float) - self.centre_px
+        rho2 = np.sum(d * d, -1) / self.radius_px ** 2
+        scale, phi = 1 + self.k1 * rho2 + self.k2 * rho2 ** 2, self.s * rho2
+        a, b = scale * np.cos(phi), scale * np.sin(phi)
+        return self.centre_px + np.stack([a * d[..., 0] - b * d[..., 1],
+                                          b * d[..., 0] + a * d[..., 1]], -1)
+
+    def undistort(self, px):
+        raise AttributeError("no closed-form inverse")  # the renderer iterates on distort
+
+
+def test_any_pixel_distortion_model_renders_the_same():
+    # The renderer takes any pixel-to-pixel model: a user's own NumPy model of the same map
+    # renders the same frame and truth as diffpose.IntensifierDistortion.
+    model = typical_intensifier((200, 240), k1=0.05, k2=0.01, s_rad=0.03)
+    mine = _NumpyIntensifier(np.asarray(model.centre_px), float(model.radius_px), 0.05, 0.01,
+                             0.03)
     p = np.random.default_rng(1).uniform([10, 10], [230, 190], (50, 2))
     np.testing.assert_allclose(np.asarray(model.distort(p)), mine.distort(p), atol=1e-9)
     scene = [single_bead((200.3, 40.8), name="a"), single_bead((90.2, 120.6), name="b")]
@@ -436,14 +470,7 @@ def test_calibration_distortion_model_renders_the_same():
     for name in ("a", "b"):
         np.testing.assert_allclose(r2.truth[name].centres_px, r1.truth[name].centres_px,
                                    atol=1e-8)
-    # (patch sizes differ with the models' stretch bounds: the quadratic inverse is fitted
-    # over different areas, a < 1 % difference at the bead edges)
     e1, e2 = r1.expected(0).astype(float), r2.expected(0).astype(float)
-    np.testing.assert_allclose(e2, e1, rtol=1e-2)
-    for name in ("a", "b"):
-        u, v = np.rint(r1.truth[name].centres_px[0, 0]).astype(int)
-        w1, w2 = (1 - e[v - 8:v + 9, u - 8:u + 9] / e[v - 8:v + 9, u - 8:u + 9].max()
-                  for e in (e1, e2))
-        np.testing.assert_allclose(centroid(w2), centroid(w1), atol=0.005)
+    np.testing.assert_allclose(e2, e1, rtol=1e-5)
     with pytest.raises(TypeError, match="distortion"):
         ImagingParams(distortion="pincushion")

@@ -165,7 +165,7 @@ def test_image_intensifier_cine_with_distortion_model():
     without it the pincushion puts them ~15 mm off along the beam."""
     seq = dp.simulate.knee_flexion_sequence(cycles=0.5, seed=1)
     cine = dp.simulate.simulate_knee_cine(seq, seed=1, intensifier=True)
-    model = cine.params.distortion.to_model()
+    model = cine.params.distortion
     clicks = {n: np.round(cine.truth[n].centres_px[0]) for n in ("femur", "tibia")}
     params = TrackingParams(detection=dp.DetectionParams(polarity="dark"))
     errs = {}

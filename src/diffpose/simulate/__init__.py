@@ -9,9 +9,9 @@
   [`ImagingParams`][diffpose.simulate.ImagingParams] presets; cines of the knee, the stylus
   and skull, the calibration cage and a distortion grid (`simulate_*`).
 
-The renderer's distortion accepts `diffpose.IntensifierDistortion` (the calibration model);
-the simulator's own parametrisation (`ImagingParams.image_intensifier`) converts to it with
-`to_model()`.
+The renderer distorts with `diffpose.IntensifierDistortion`, the model the calibration fits and
+`track` corrects with (the `ImagingParams.image_intensifier` preset is one), or any other
+pixel-to-pixel model.
 """
 
 from ._anatomy import MU_PER_MM as MU_PER_MM

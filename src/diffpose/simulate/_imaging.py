@@ -9,11 +9,12 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
+from typing import Any
 
 import numpy as np
 
 from ._anatomy import MU_PER_MM
-from ._distortion import IntensifierDistortion, is_pixel_distortion_model
+from ._distortion import is_pixel_distortion_model, typical_intensifier
 
 _BIT_DEPTHS = (8, 10, 12, 16)
 
@@ -69,9 +70,10 @@ class ImagingParams:
             the whole rectangular detector.
         field_centre_px: `(u, v)` centre of the circular field; default the image centre.
         outside_level: pixel value outside the circular field, as a fraction of full scale.
-        distortion: `None`, an `IntensifierDistortion` (this package's pincushion + S map) or
-            a pixel-to-pixel model such as `diffpose.geometry.IntensifierDistortion` (the
-            model the calibration fits), so simulated and fitted distortions can be compared.
+        distortion: `None` or a pixel-to-pixel model: `diffpose.IntensifierDistortion` (the
+            model the calibration fits and `track` corrects with, so simulated and fitted
+            distortions can be compared) or any model with `distort(px)`/`undistort(px)`,
+            `coordinates = "pixels"`, `centre_px` and `radius_px`.
         response: `"log"` (default: pixel ∝ `ln(I0 / I) + log_offset`, the
             flat-field-corrected line integral, full scale at `log_range`; what flat panels
             display) or `"linear"`
@@ -102,7 +104,7 @@ class ImagingParams:
     field_radius_px: float | None = None
     field_centre_px: tuple[float, float] | None = None
     outside_level: float = 0.0
-    distortion: IntensifierDistortion | None = None
+    distortion: Any = None
     response: str = "log"
     log_range: float = 8.0
     log_offset: float = 0.3
@@ -155,12 +157,9 @@ class ImagingParams:
                 raise ValueError("ImagingParams: field_centre_px must be (u, v).")
             for x in c:
                 _real(x, "field_centre_px")
-        if self.distortion is not None and not (
-                isinstance(self.distortion, IntensifierDistortion)
-                or is_pixel_distortion_model(self.distortion)):
-            raise TypeError("ImagingParams: distortion must be None, a "
-                            "diffpose.simulate IntensifierDistortion or a pixel-to-pixel model "
-                            "such as diffpose.geometry.IntensifierDistortion; got "
+        if self.distortion is not None and not is_pixel_distortion_model(self.distortion):
+            raise TypeError("ImagingParams: distortion must be None or a pixel-to-pixel model "
+                            "such as diffpose.IntensifierDistortion; got "
                             f"{type(self.distortion).__name__}.")
 
     # --- presets ------------------------------------------------------------------------------
@@ -194,7 +193,7 @@ class ImagingParams:
                    electronic_noise=4.0, psf_sigma_px=0.8, scatter_fraction=0.25,
                    texture_sd=0.03, background_strength=0.6, vignetting=0.3,
                    field_radius_px=0.48 * min(rows, cols),
-                   distortion=IntensifierDistortion.typical((rows, cols)))
+                   distortion=typical_intensifier((rows, cols)))
         return dataclasses.replace(base, **overrides)
 
     @property
