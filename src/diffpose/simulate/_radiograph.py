@@ -17,7 +17,7 @@ differentiated). Physics per frame, for every pixel of the detector:
    pixels integrate them; the background is smooth), scatter / veiling glare (a fraction of
    the primary blurred over ~17 mm), vignetting `1 − vignetting · (ρ/ρ_field)²`, circular
    field (outside: a constant level), optional image-intensifier distortion
-   (`IntensifierDistortion`).
+   (a pixel-to-pixel model such as `diffpose.IntensifierDistortion`).
 4. **Noise**: quantum noise with variance equal to the expected photon count (Poisson; drawn as
    a Gaussian with the Poisson variance where a pixel expects ≥ 30 photons, unless
    `exact_poisson`) plus Gaussian electronic noise.
@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import math
 import numbers
+from typing import cast
 
 import cv2
 import numpy as np
@@ -101,11 +102,11 @@ class Renderer:
         if seed < 0:
             raise ValueError(f"render_frames: seed must be non-negative; got {seed}.")
         items, scene_times = _as_scene(scene, params)
-        counts = {b.num_frames for b in items} - {None}
+        counts = {b.num_frames for b in items if b.num_frames is not None}
         if len(counts) > 1:
             raise ValueError(f"render_frames: all bodies need the same number of frames; got "
                              f"{sorted(counts)}.")
-        num_frames = counts.pop() if counts else 1
+        num_frames: int = counts.pop() if counts else 1
         if times_s is None:
             times_s = scene_times
         if times_s is not None:
@@ -220,7 +221,7 @@ class Renderer:
         if p.motion_samples is not None:
             s = p.motion_samples
         else:
-            dt = np.diff(self.times_s)
+            dt = np.diff(cast(np.ndarray, self.times_s))  # set: __init__ requires it here
             step = np.linalg.norm(np.diff(uv, axis=0), axis=-1) / dt[:, None]  # px/s
             step = step[np.isfinite(step)]
             speed = float(step.max()) if step.size else 0.0
@@ -287,6 +288,7 @@ class Renderer:
                 warped = cv2.warpAffine(canvas, affines[k], size_h, flags=cv2.INTER_LINEAR,
                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
                 acc = warped if acc is None else cv2.add(acc, warped)
+            acc = cast(np.ndarray, acc)  # `_moving` is not empty
             a = cv2.subtract(self._neg_static, cv2.resize(acc, (cols, rows),
                                                           interpolation=cv2.INTER_LINEAR))
         else:
@@ -452,7 +454,8 @@ class Renderer:
         else:
             cv2.setRNGSeed(int(self._noise_seeds[k]))
             z = self._z
-            cv2.randn(z, 0.0, 1.0)
+            # (cv2's stubs want arrays for the mean and SD; OpenCV takes scalars as Scalars)
+            cv2.randn(z, 0.0, 1.0)  # pyright: ignore[reportCallIssue,reportArgumentType]
             lam_min = cv2.minMaxLoc(lam, mask=self._inside_u8)[0]
             low = None
             if lam_min < _GAUSS_MIN_PHOTONS:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -26,9 +27,10 @@ class SceneBody:
         name: the key of this body's truth.
         markers_mm: `(n,3)` bead centres in the body frame (any `n ≥ 1`; a `RigidBody`
             needs 4, a stylus tip or an occluding ball does not).
-        radius_mm: `(n,)` bead radii, mm.
+        radius_mm: `(n,)` bead radii, mm (a scalar: the same for all).
         pose: world-from-body `Pose`, batched over the `T` frames (or unbatched: static).
-        mu_per_mm: `(n,)` bead attenuation per mm, or `None` for `ImagingParams.bead_mu_per_mm`.
+        mu_per_mm: `(n,)` bead attenuation per mm (a scalar: the same for all), or `None` for
+            `ImagingParams.bead_mu_per_mm`.
         anatomy: background `Capsule`s in the body frame, moving with it.
         occluder: its beads hide the beads of other bodies behind them (e.g. a metal ball):
             such beads are flagged not visible in the truth.
@@ -38,9 +40,9 @@ class SceneBody:
 
     name: str
     markers_mm: np.ndarray
-    radius_mm: np.ndarray
+    radius_mm: np.ndarray | float  # a scalar is broadcast to (n,)
     pose: Pose
-    mu_per_mm: np.ndarray | None = None
+    mu_per_mm: np.ndarray | float | None = None
     anatomy: tuple[Capsule, ...] = ()
     occluder: bool = False
 
@@ -131,7 +133,7 @@ def _so3_log(r: np.ndarray) -> np.ndarray:
 
 
 def _geometry_np(geometry: XrayGeometry) -> dict:
-    g = {
+    g: dict[str, Any] = {
         "source": np.asarray(geometry.source_mm, dtype=np.float64),
         "origin": np.asarray(geometry.detector_origin_mm, dtype=np.float64),
         "u": np.asarray(geometry.detector_u, dtype=np.float64),
