@@ -57,7 +57,8 @@ from ._outputs import atomic_file, inputs_hash, inputs_record, read_run_json
 try:
     import tomllib
 except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
+    # tomli is a dependency on Python < 3.11 only, so it may be absent where this is checked.
+    import tomli as tomllib  # pyright: ignore[reportMissingImports]
 
 __all__ = ["BatchReport", "TrialResult", "load_study", "run_batch", "run_trial"]
 
@@ -416,14 +417,17 @@ def run_batch(study, *, scheduler: str | None = None, workers: int | None = None
 
 def _run_on_dask(todo, results, runner, *, scheduler, workers, threads_per_worker, processes,
                  allowed_failures, verbose) -> None:
-    import dask
+    import dask.config
     from distributed import Client, LocalCluster, as_completed
 
     cluster = None
     with dask.config.set({"distributed.scheduler.allowed-failures": int(allowed_failures)}):
         if scheduler is None:
+            # None turns the dashboard off (LocalCluster tests `is not None`); distributed's
+            # unannotated parameter is inferred as str from its default ":8787".
             cluster = LocalCluster(n_workers=workers, threads_per_worker=threads_per_worker,
-                                   processes=processes, dashboard_address=None,
+                                   processes=processes,
+                                   dashboard_address=None,  # pyright: ignore[reportArgumentType]
                                    silence_logs=logging.CRITICAL)
             client = Client(cluster)
         else:

@@ -31,10 +31,14 @@ from __future__ import annotations
 import argparse
 import math
 import os
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from .io import csv_rows as _rows
+
+if TYPE_CHECKING:
+    from .geometry import XrayGeometry
 
 FORMATS = ("auto", "diffpose", "xmalab", "tra")
 UNITS_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
@@ -327,7 +331,7 @@ def _align(est: _Series, ref: _Series):
     return frames, q_e, t_e, q_r, t_r, sd, times
 
 
-def _geometry(path, units):
+def _geometry(path, units) -> XrayGeometry:
     from .calibrate import load_geometry, read_mayacam
 
     if path.lower().endswith(".json"):
@@ -336,7 +340,8 @@ def _geometry(path, units):
                              f"MayaCam/XMALab/.tra files only.")
         return load_geometry(path)
     # Only the detector axes are used: lens distortion does not change them.
-    return read_mayacam(path, units=units, ignore_distortion=True)
+    # (Without return_distortion, read_mayacam returns the geometry alone.)
+    return cast("XrayGeometry", read_mayacam(path, units=units, ignore_distortion=True))
 
 
 def run_compare(args) -> int:
@@ -366,7 +371,8 @@ def run_compare(args) -> int:
     estimate, reference = pose(q_e, t_e), pose(q_r, t_r)
     if sd is not None and geometry is None:
         sd = None  # detector-axis SDs need the detector
-    kwargs = dict(level=args.level, max_lag_frames=args.max_lag, estimate_sd_detector=sd)
+    kwargs: dict[str, Any] = dict(level=args.level, max_lag_frames=args.max_lag,
+                                  estimate_sd_detector=sd)
     if args.fps is not None:
         kwargs["frame_rate_hz"] = args.fps
     elif times is not None and frames.size > 1 and np.all(np.diff(times) > 0):
@@ -377,9 +383,9 @@ def run_compare(args) -> int:
         raise ValueError(f"{args.estimate} vs {args.reference}: {err}") from None
     os.makedirs(out, exist_ok=True)
     report = comp.report()
+    axes = "world" if geometry is None else f"detector of {args.calibration}"
     header = (f"diffpose compare\nestimate:  {args.estimate}\nreference: {args.reference}\n"
-              f"axes: {'detector of ' + args.calibration if geometry is not None else 'world'}"
-              f"\n\n")
+              f"axes: {axes}\n\n")
     _write_text(os.path.join(out, "report.txt"), header + report + "\n")
     comp.to_csv(os.path.join(out, "comparison.csv"))
     comp.errors_to_csv(os.path.join(out, "errors.csv"))

@@ -293,17 +293,21 @@ class RunFolder:
         """Where output `name` will be after `commit`."""
         return os.path.join(self.out_dir, os.path.normpath(name))
 
-    def _staged(self) -> list[str]:
+    @staticmethod
+    def _staged(stage: str) -> list[str]:
         names = []
-        for dp, _dirs, files in os.walk(self.staging):
+        for dp, _dirs, files in os.walk(stage):
             for f in files:
-                names.append(os.path.relpath(os.path.join(dp, f), self.staging))
+                names.append(os.path.relpath(os.path.join(dp, f), stage))
         return sorted(names)
 
     def commit(self, **info) -> dict:
         """Write `run.json` and move every staged output into the output folder; returns the
         `run.json` content."""
-        staged = [n for n in self._staged() if n != RUN_JSON]
+        stage = self.staging
+        if stage is None:
+            raise RuntimeError("RunFolder.commit outside its `with` block (or a second commit).")
+        staged = [n for n in self._staged(stage) if n != RUN_JSON]
         top = sorted({n.split(os.sep)[0] for n in staged})
         record = {"format": RUN_FORMAT, "kind": self.kind, "complete": True,
                   "started_utc": self._created,
@@ -311,11 +315,11 @@ class RunFolder:
                   "versions": versions(), "argv": list(sys.argv)}
         record.update(info)
         record["outputs"] = staged
-        with atomic_file(os.path.join(self.staging, RUN_JSON)) as f:
+        with atomic_file(os.path.join(stage, RUN_JSON)) as f:
             json.dump(record, f, indent=2, sort_keys=False, default=_json_default)
             f.write("\n")
         if not os.path.isdir(self.out_dir):
-            os.replace(self.staging, self.out_dir)
+            os.replace(stage, self.out_dir)
         else:
             old = read_run_json(self.out_dir)
             # no run.json while the folder is in between two runs: it marks a complete run
@@ -324,17 +328,17 @@ class RunFolder:
             stale = set(self.owned) | set(top)
             if old is not None:
                 stale |= {r for r in map(_safe_relative, old.get("outputs", [])) if r}
-            staging = os.path.abspath(self.staging)
+            staging = os.path.abspath(stage)
             for name in sorted(stale):
                 target = os.path.abspath(os.path.join(self.out_dir, name))
                 if os.path.commonpath([target, staging]) == staging:
                     continue
                 _remove(target)
             for name in top:
-                os.replace(os.path.join(self.staging, name), os.path.join(self.out_dir, name))
-            os.replace(os.path.join(self.staging, RUN_JSON),
+                os.replace(os.path.join(stage, name), os.path.join(self.out_dir, name))
+            os.replace(os.path.join(stage, RUN_JSON),
                        os.path.join(self.out_dir, RUN_JSON))
-            os.rmdir(self.staging)
+            os.rmdir(stage)
         self.staging = None
         self.committed = True
         return record

@@ -35,6 +35,7 @@ import dataclasses
 import os
 import re
 from collections.abc import Mapping
+from typing import cast
 
 import numpy as np
 
@@ -104,7 +105,7 @@ class PointsSolution:
             for s, k in self.status_counts()[n].items():
                 if s != "OK":
                     lines.append(f"  {s:<20} {k:>7}")
-        if self.moving is not None:
+        if self.moving is not None and self.kinematics_valid is not None:
             lines.append(f"kinematics: {self.moving} relative to {self.reference}, "
                          f"{int(np.sum(self.kinematics_valid))} of {self.num_frames} frames valid")
         return "\n".join(lines)
@@ -337,10 +338,10 @@ def _body_from_3d(name, names, markers3d, units):
                          "markers3d (CLI: --markers3d FILE), an XMALab 3D points CSV with their "
                          "positions.")
     if isinstance(markers3d, MarkerPoints3D):
-        idx = [markers3d.names.index(m) if m in markers3d.names else None for m in names]
-        missing = [m for m, i in zip(names, idx) if i is None]
+        missing = [m for m in names if m not in markers3d.names]
         if missing:
             raise ValueError(f"body {name!r}: markers3d has no marker(s) {', '.join(missing)}.")
+        idx = [markers3d.names.index(m) for m in names]
         pts = markers3d.points_mm[:, idx]
         where = "markers3d"
     else:
@@ -377,8 +378,9 @@ def _load_body(name, spec, *, markers3d, units, radius_mm):
         if _is_diffpose_body(path):
             body, labels = _diffpose_body(path, name)
         else:
-            body, labels = read_xmalab_reference(path, name=name, units=units,
-                                                 return_names=True)
+            body, labels = cast("tuple[RigidBody, tuple[str, ...]]",
+                                read_xmalab_reference(path, name=name, units=units,
+                                                      return_names=True))
         if explicit is not None:
             n = body.markers_mm.shape[0]
             if len(explicit) != n:
@@ -693,7 +695,7 @@ def solve_points(points, bodies: Mapping, calibration, *, camera: int = 1, units
             bodies={n: {"markers": list(markers[n]), "status_counts": c,
                         "sigma_px": float(fits[n].sigma_px)}
                     for n, c in sol.status_counts().items()},
-            kinematics=None if moving is None else {
+            kinematics=None if valid is None else {  # valid is set exactly when moving is
                 "moving": moving, "reference": reference, "valid_frames": int(np.sum(valid))})
     paths = {k: run.final(v) for k, v in rel.items()}
     paths["run"] = run.final("run.json")

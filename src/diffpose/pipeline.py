@@ -133,7 +133,7 @@ def write_overlay(path, image, tr: Track, frame: int, geometry: XrayGeometry) ->
 def _overlay_frames(tr: Track, count: int) -> list[int]:
     """The first frame, the worst frames (lost or recovered) and evenly spaced others."""
     n = tr.num_frames
-    bad = sorted({i for name in tr.names for i in np.nonzero(tr.status[name] != 0)[0]})
+    bad = sorted({int(i) for name in tr.names for i in np.nonzero(tr.status[name] != 0)[0]})
     picks = [0] + bad[: max(count // 2, 1)]
     for i in np.linspace(0, n - 1, count).astype(int):
         if len(picks) >= count:
@@ -284,7 +284,7 @@ def track_to_outputs(tr: Track, geometry: XrayGeometry, frames, out_dir, *, movi
                     for n, c in status_counts(tr).items()},
             kinematics=None if moving is None else {"moving": moving, "reference": reference,
                                                      "valid_frames": int(np.sum(valid))})
-    paths = {k: run.final(v) for k, v in rel.items()}
+    paths: dict[str, str | list[str]] = {k: run.final(v) for k, v in rel.items()}
     paths["overlays"] = [run.final(v) for v in over]
     summary["paths"] = paths
     summary["paths"]["run"] = run.final("run.json")

@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import cast
 
 import numpy as np
 from scipy import special, stats
@@ -173,7 +174,7 @@ def error_statistics(errors, *, level: float = 0.95, names=None) -> ErrorStatist
             raise ValueError(f"{fn}: names must be {k} strings (one per column); got "
                              f"{names!r}.")
     z = float(stats.norm.ppf(0.5 + level / 2))
-    cols = {f: np.empty(k) for f in ErrorStatistics.FIELDS}
+    cols: dict[str, np.ndarray] = {f: np.empty(k) for f in ErrorStatistics.FIELDS}
     cols["n"] = np.empty(k, dtype=np.int64)
     for j in range(k):
         x = e[:, j][np.isfinite(e[:, j])]
@@ -238,10 +239,12 @@ class LagCheck:
         if not self.assessed:
             return f"time lag: not assessed ({self.reason})"
         s = f"time lag: {self.lag_frames:+.3f} ± {self.se_frames:.3f} frames"
+        # assessed: the numeric fields are set (se_s together with lag_s)
         if self.lag_s is not None:
-            s += f" ({self.lag_s * 1e3:+.3f} ± {self.se_s * 1e3:.3f} ms)"
+            s += f" ({self.lag_s * 1e3:+.3f} ± {cast(float, self.se_s) * 1e3:.3f} ms)"
         verdict = "significant" if self.significant else "not significant"
-        p = f"p = {self.p_value:.3g}" if self.p_value > 0 else "p < 1e-300"
+        p_value = cast(float, self.p_value)
+        p = f"p = {p_value:.3g}" if p_value > 0 else "p < 1e-300"
         s += f", {verdict} ({p})"
         if self.at_search_limit:
             s += "; the peak is at the end of the searched range"

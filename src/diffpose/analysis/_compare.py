@@ -584,7 +584,7 @@ def compare_poses(estimate, reference, geometry: XrayGeometry | None, *, valid=N
 
     # --- covariances and coverage ----------------------------------------------------------
     cov_world = None
-    cov = {a: None for a in frames}
+    cov: dict[str, np.ndarray] = {}
     if est_cov is not None:
         cov_world = est_cov if ref_cov is None else est_cov + ref_cov
     elif sd_det is not None:
@@ -602,9 +602,9 @@ def compare_poses(estimate, reference, geometry: XrayGeometry | None, *, valid=N
     elif ref_cov is not None:
         cov_world = ref_cov
     z = float(stats.norm.ppf(0.5 + lvl / 2))
-    sd = {a: None for a in frames}
-    coverage = {a: None for a in frames}
-    coverage_n = {a: None for a in frames}
+    sd: dict[str, np.ndarray | None] = {a: None for a in frames}
+    coverage: dict[str, np.ndarray | None] = {a: None for a in frames}
+    coverage_n: dict[str, np.ndarray | None] = {a: None for a in frames}
     cov6 = cov3 = None
     n6 = n3 = 0
     if cov_world is not None:
@@ -620,10 +620,9 @@ def compare_poses(estimate, reference, geometry: XrayGeometry | None, *, valid=N
             sd[a] = s
             has = np.isfinite(s) & used[:, None]
             inside = (np.abs(np.where(has, errors[a], 0.0)) <= z * np.where(has, s, 0.0)) & has
-            coverage_n[a] = has.sum(axis=0)
+            coverage_n[a] = n_a = has.sum(axis=0)
             with np.errstate(invalid="ignore", divide="ignore"):
-                coverage[a] = np.where(coverage_n[a] > 0,
-                                       inside.sum(axis=0) / np.maximum(coverage_n[a], 1),
+                coverage[a] = np.where(n_a > 0, inside.sum(axis=0) / np.maximum(n_a, 1),
                                        np.nan)
         m6 = _mahalanobis(world_err, cov_world)
         m3 = _mahalanobis(d_t, cov_world[:, 3:, 3:])

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 import jax.numpy as jnp
 
 from ..geometry import Pose
@@ -71,4 +73,4 @@ def rotation_from_cardan(angles, sequence: str = "xyz") -> jnp.ndarray:
             m = [[c, -s, zero], [s, c, zero], [zero, zero, one]]
         m = jnp.stack([jnp.stack(row, -1) for row in m], -2)
         out = m if out is None else jnp.einsum("...ij,...jk->...ik", out, m)
-    return out
+    return cast(jnp.ndarray, out)  # three axes: never None

@@ -4,6 +4,7 @@ posterior as a jit-compiled JAX function of the walkers, compiled once per shape
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import equinox as eqx
 import jax
@@ -130,7 +131,7 @@ class _Model(eqx.Module):
             out += _whiten(self.prior_whiten, d)
         if self.calib_index:
             theta, source, _, _, pp, _ = self._camera(x)
-            m = self.calib_mean
+            m = cast(Reference, self.calib_mean)  # set whenever calib_index is
             # rotation offset from the prior's detector: exp(δω) R_ref R_mᵀ
             c_rot = self.ref.rotation @ m.rotation.T
             rd = _q_from_rotvec(theta[3], theta[4], theta[5])

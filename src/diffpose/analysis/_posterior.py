@@ -35,6 +35,7 @@ import math
 import numbers
 import time
 import warnings
+from typing import cast
 
 import emcee
 import jax.numpy as jnp
@@ -250,7 +251,8 @@ def sample_posterior(body: RigidBody, pixels, geometry: XrayGeometry, *, sigma_p
     t0 = time.perf_counter()
     sampler.run_mcmc(emcee.State(start, log_prob=lp0), nsteps, progress=progress)
     t_sampling = time.perf_counter() - t0
-    chain = sampler.get_chain()
+    # emcee's get_value is unannotated; its inferred None is for absent blobs only
+    chain = cast(np.ndarray, sampler.get_chain())
     tau = np.asarray(emcee.autocorr.integrated_time(chain, c=5, tol=0, quiet=True), np.float64)
     tau_max = float(np.max(tau))
     reliable = bool(nsteps >= CHAIN_TAU_FACTOR * tau_max)
@@ -264,7 +266,7 @@ def sample_posterior(body: RigidBody, pixels, geometry: XrayGeometry, *, sigma_p
         burn = min(int(math.ceil(3.0 * tau_max)), nsteps // 2)
     if thin is None:
         thin = max(1, int(tau_max // 2))
-    flat = sampler.get_chain(discard=burn, thin=thin, flat=True)
+    flat = cast(np.ndarray, sampler.get_chain(discard=burn, thin=thin, flat=True))
     if index:
         # the world tangents of the whole chain, a shape fixed by (nsteps, nwalkers), then emcee's
         # discard/thin selection: the kept count depends on τ, and would recompile per frame
@@ -273,7 +275,7 @@ def sample_posterior(body: RigidBody, pixels, geometry: XrayGeometry, *, sigma_p
         pose_samples = world[burn + thin - 1::thin].reshape(-1, 6)
     else:
         pose_samples = flat[:, :6]
-    flat_lp = sampler.get_log_prob(discard=burn, thin=thin, flat=True)
+    flat_lp = cast(np.ndarray, sampler.get_log_prob(discard=burn, thin=thin, flat=True))
     return Posterior(
         reference=model.base, samples=pose_samples, log_prob=flat_lp,
         laplace_covariance=0.5 * (laplace_pose + laplace_pose.T),
