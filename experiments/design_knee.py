@@ -40,23 +40,8 @@ from pathlib import Path
 import numpy as np
 
 import diffpose as dp
-
-try:  # the public names, once diffpose.analysis re-exports them
-    from diffpose.analysis import (
-        design_markers,
-        monte_carlo_sd,
-        out_of_plane_sd,
-        plot_design,
-        verify_design,
-    )
-except ImportError:  # pragma: no cover - until then
-    from diffpose.analysis import (
-        design_markers,
-        monte_carlo_sd,
-        out_of_plane_sd,
-        plot_design,
-        verify_design,
-    )
+from diffpose.analysis import design_markers, monte_carlo_sd, out_of_plane_sd, verify_design
+from diffpose.plots import plot_design
 
 LO = np.array([-25.0, -20.0, -5.0])
 HI = np.array([25.0, 20.0, 45.0])

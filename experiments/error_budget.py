@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 
 import diffpose as dp
-from diffpose.analysis import bead_subsets, error_budget, monte_carlo_sd, plot_error_budget
+from diffpose.analysis import bead_subsets, error_budget, monte_carlo_sd
+from diffpose.plots import plot_error_budget
 
 DOFS = ("rot_u", "rot_v", "rot_out", "t_u", "t_v", "t_out")
 

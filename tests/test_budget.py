@@ -15,9 +15,9 @@ from diffpose.analysis import (
     error_budget,
     monte_carlo_sd,
     out_of_plane_sd,
-    plot_error_budget,
     rotate_view,
 )
+from diffpose.plots import plot_error_budget
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from diffpose._cli_design import add_parser, knee_view_poses
-from diffpose.analysis import Design, design_markers, out_of_plane_sd, plot_design, verify_design
+from diffpose.analysis import Design, design_markers, out_of_plane_sd, verify_design
+from diffpose.plots import plot_design
 
 BOX = (np.full(3, -20.0), np.full(3, 20.0))
 ITER = 300  # one compiled optimiser for most tests (n = 8, mean objective)

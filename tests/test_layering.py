@@ -4,7 +4,7 @@ through that package's `__init__` (`from diffpose.estimate import Camera`, never
 the application layer above it.
 
 Packages: the sub-packages of `diffpose` (`geometry`, `estimate`, `calibrate`, `analysis`,
-`images`, `io`, `simulate`). The top-level modules (`cli`, `pipeline`, `demo`, `plots`, the
+`images`, `io`, `simulate`, `plots`). The top-level modules (`cli`, `pipeline`, `demo`, the
 `_cli_*`/`_batch`/`_solve_points` helpers) are the application layer; like the packages they
 reach a package's names through its `__init__` only. The root's private utility modules
 `_outputs` (atomic file writes, run folders) and `_cache` (compilation cache) are shared by
@@ -18,14 +18,14 @@ import sys
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1] / "src" / "diffpose"
-PACKAGES = ("geometry", "estimate", "calibrate", "analysis", "images", "io", "simulate")
+PACKAGES = ("geometry", "estimate", "calibrate", "analysis", "images", "io", "simulate",
+            "plots")
 SHARED_ROOT_MODULES = ("_outputs", "_cache", "_units")
 # The layer map (docs/architecture.md): a package may import the packages of lower rank only.
 RANK = {"geometry": 0, "estimate": 1, "images": 2, "calibrate": 3, "io": 4, "analysis": 4,
-        "simulate": 5}
-# Known upward calls, each a lazy import inside one method, kept until the plotting layer
-# becomes the `diffpose.plots` package (issue 14): `Comparison.plot` draws with
-# `diffpose.plots.plot_comparison`.
+        "simulate": 5, "plots": 5}
+# Known upward calls, each a lazy import inside one method: `Comparison.plot` draws with
+# `diffpose.plots.plot_comparison` (a convenience for the most common figure).
 UPWARD = {("analysis", "plots")}
 
 
@@ -76,7 +76,7 @@ def _check(where, own, target, names):
                     f"{'.'.join(target)}"]
         return []
     out = []
-    if own is not None and RANK[tpkg] >= RANK[own]:
+    if own is not None and RANK[tpkg] >= RANK[own] and (own, tpkg) not in UPWARD:
         out.append(f"{where}: {own} may not import {tpkg} (layering)")
     if any(p.startswith("_") for p in target[2:]):
         out.append(f"{where}: private module {'.'.join(target)}")
@@ -97,6 +97,21 @@ def _violations():
 
 def test_no_cross_package_private_imports():
     bad = _violations()
+    assert not bad, "\n".join(bad)
+
+
+def test_only_the_plots_package_draws():
+    """matplotlib is imported by `diffpose.plots` and the application layer only."""
+    bad = []
+    for path, parts, _ in _modules():
+        own = parts[1] if len(parts) > 1 and parts[1] in PACKAGES else None
+        if own is None or own == "plots":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            mods = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                    [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            bad += [f"{path.relative_to(ROOT.parent)}:{node.lineno}: {m}" for m in mods
+                    if m.split(".")[0] == "matplotlib"]
     assert not bad, "\n".join(bad)
 
 

@@ -18,7 +18,7 @@ from diffpose.analysis import (  # noqa: E402
     check_laplace,
     sample_posterior,
 )
-from diffpose.analysis._corner import DETECTOR_LABELS, corner_plot  # noqa: E402
+from diffpose.plots import DETECTOR_LABELS, corner_plot  # noqa: E402
 
 SIGMA = 0.05
 

@@ -18,7 +18,6 @@ from .analysis import Posterior as Posterior
 from .analysis import cardan_angles as cardan_angles
 from .analysis import check_laplace as check_laplace
 from .analysis import compare_poses as compare_poses
-from .analysis import corner_plot as corner_plot
 from .analysis import design_markers as design_markers
 from .analysis import detector_sd as detector_sd
 from .analysis import error_budget as error_budget
@@ -88,5 +87,6 @@ from .images import detect_blobs as detect_blobs
 from .images import detect_markers as detect_markers
 from .images import find_bodies as find_bodies
 from .images import track as track
+from .plots import corner_plot as corner_plot
 
 __version__ = "0.1.0"

@@ -229,7 +229,8 @@ def _write_csv(path, header, rows):
 def _design(args) -> int:
     import numpy as np
 
-    from .analysis import design_markers, plot_design, verify_design
+    from .analysis import design_markers, verify_design
+    from .plots import plot_design
 
     lo, hi = _box(args.box)
     geometry = _geometry(args)

@@ -74,7 +74,7 @@ def corner_plot(samples, *, labels=None, truths=None, gaussian=None, degrees_col
             if i == j:
                 ax.hist(x[:, i], bins=bins, range=(lo[i], hi[i]), density=True,
                         histtype="step", color="k")
-                if gm is not None and gc[i, i] > 0:
+                if gm is not None and gc is not None and gc[i, i] > 0:
                     g = np.linspace(lo[i], hi[i], 200)
                     s = np.sqrt(gc[i, i])
                     ax.plot(g, np.exp(-0.5 * ((g - gm[i]) / s) ** 2) / (s * np.sqrt(2 * np.pi)),
@@ -86,7 +86,7 @@ def corner_plot(samples, *, labels=None, truths=None, gaussian=None, degrees_col
                 ax.imshow(h.T, origin="lower", extent=(xe[0], xe[-1], ye[0], ye[-1]),
                           aspect="auto", cmap="Greys")
                 _contours(ax, h, xe, ye, levels)
-                if gm is not None:
+                if gm is not None and gc is not None:
                     _ellipses(ax, gm[[j, i]], gc[np.ix_([j, i], [j, i])])
             if tr is not None:
                 ax.axvline(tr[j], color="C0", lw=0.8)

@@ -150,7 +150,7 @@ def plot_comparison(comparison, path="comparison.png", *, axes: str | None = Non
 
     Returns `path` as a string.
     """
-    from .analysis import Comparison
+    from ..analysis import Comparison
 
     if abscissa not in ("reference", "mean"):
         raise ValueError(f"plot_comparison: abscissa must be 'reference' or 'mean'; got "
@@ -240,9 +240,9 @@ def plot_pose_uncertainty(times_s, fit, geometry, path="pose_uncertainty.png", *
 
     Returns `path` as a string.
     """
-    from .analysis import pose_dofs
-    from .estimate import PoseFit
-    from .geometry import Pose, XrayGeometry
+    from ..analysis import pose_dofs
+    from ..estimate import PoseFit
+    from ..geometry import Pose, XrayGeometry
 
     fn = "plot_pose_uncertainty"
     t = np.array(times_s, dtype=np.float64)
