@@ -17,6 +17,8 @@ recover the band.
 
 from __future__ import annotations
 
+from typing import cast
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -228,9 +230,10 @@ class BandedSequenceSolver(lx.AbstractLinearSolver):
         del options
         t = self.num_frames
         if state.frames is not None:
+            prior = cast(jnp.ndarray, state.prior)  # set together with `frames`
             rhs = batched_transpose_apply(state.frames, vector["frames"])
             for j in range(3):
-                rhs = rhs.at[j:t - 2 + j].add(batched_transpose_apply(state.prior[:, j],
+                rhs = rhs.at[j:t - 2 + j].add(batched_transpose_apply(prior[:, j],
                                                                       vector["prior"]))
         else:
             rhs = vector

@@ -11,6 +11,8 @@ batched matrix products behave the same way. The maths is the ordinary pinhole m
 
 from __future__ import annotations
 
+from typing import Any
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -67,7 +69,7 @@ class Linearisation(eqx.Module):
     def normal_equations(self):
         """`JᵀJ` as nested lists (6×6) and `Jᵀr` as a list (6)."""
         ju, jv = self.ju, self.jv
-        jtj = [[None] * 6 for _ in range(6)]
+        jtj: list[list[Any]] = [[None] * 6 for _ in range(6)]
         for a in range(6):
             for b in range(a, 6):
                 jtj[a][b] = jtj[b][a] = usum(ju[a] * ju[b] + jv[a] * jv[b])
@@ -116,8 +118,8 @@ def _cholesky_factor(a):
     call), with the reciprocals of its diagonal. Pivots are clamped at the dtype's `tiny`."""
     n = len(a)
     tiny = jnp.finfo(jnp.result_type(a[0][0])).tiny
-    low = [[None] * n for _ in range(n)]
-    inv = [None] * n
+    low: list[list[Any]] = [[None] * n for _ in range(n)]
+    inv: list[Any] = [None] * n
     for j in range(n):
         s = a[j][j] - sum((low[j][k] * low[j][k] for k in range(j)), start=0.0)
         low[j][j] = jnp.sqrt(jnp.maximum(s, tiny))
@@ -147,11 +149,11 @@ def _cholesky_substitute(factor, b):
     the Python literal 0.0."""
     low, inv = factor
     n = len(b)
-    y = [None] * n
+    y: list[Any] = [None] * n
     for i in range(n):
         r = b[i] - _terms((low[i][k], y[k]) for k in range(i))
         y[i] = 0.0 if _is_zero(r) else r * inv[i]
-    x = [None] * n
+    x: list[Any] = [None] * n
     for i in reversed(range(n)):
         x[i] = (y[i] - _terms((low[k][i], x[k]) for k in range(i + 1, n))) * inv[i]
     return x

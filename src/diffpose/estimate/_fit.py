@@ -77,8 +77,8 @@ class PoseFit(eqx.Module):
         leaves = {name: getattr(self, name) for name in self.__dataclass_fields__}
         out = {}
         for name, value in leaves.items():
-            keep = name in ("sigma_px", "smoothing") or value is None
-            out[name] = value if keep else value[index]
+            keep = name in ("sigma_px", "smoothing")
+            out[name] = value if keep or value is None else value[index]
         return PoseFit(**out)
 
     def covariance_detector(self, geometry: XrayGeometry) -> jnp.ndarray:

@@ -16,6 +16,7 @@ A batch is one `jax.vmap` inside one `eqx.filter_jit`: it compiles once per inpu
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -93,7 +94,8 @@ def _optx_residual_jvp(primals, tangents):
     leaves = jax.tree_util.tree_leaves(targs, is_leaf=lambda x: isinstance(x, SymbolicZero))
     if any(not isinstance(leaf, SymbolicZero) for leaf in leaves):
         targs = jax.tree_util.tree_map(
-            lambda t: jnp.zeros(t.shape, t.dtype) if isinstance(t, SymbolicZero) else t, targs,
+            lambda t: jnp.zeros(t.shape, t.dtype)  # pyright: ignore[reportArgumentType]
+            if isinstance(t, SymbolicZero) else t, targs,
             is_leaf=lambda x: isinstance(x, SymbolicZero))
         _, t_args = jax.jvp(lambda a: _residual_plain(y, a), (args,), (targs,))
         t_out = t_out + t_args
@@ -139,7 +141,8 @@ def _refined_hypotheses(markers, axes, px, w, cam, gn_steps, init=None, mirror=F
     return poses, costs, jnp.argmin(costs)
 
 
-def _solve_frame(markers, axes, pixels, visible, init, cam, solver, max_steps, gn_steps):
+def _solve_frame(markers, axes, pixels, visible, init, cam, solver, max_steps,
+                 gn_steps) -> dict[str, Any]:
     nvis = usum(visible.astype(jnp.int32))
     _, scatter = weighted_spread(markers, visible.astype(markers.dtype))
     enough = nvis >= 4
@@ -388,10 +391,12 @@ def solve_pose(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None, in
     if np.ndim(pixels_arr) != 2:
         raise ValueError(f"solve_pose: pixels must have shape (n, 2); got {np.shape(pixels)}. "
                          "Use solve_sequence for (T, n, 2).")
-    m = None if mask is None else jnp.asarray(mask)[None]
-    if m is not None and m.shape[1:] != (np.shape(pixels)[0],):
-        raise ValueError(f"solve_pose: mask must have shape ({np.shape(pixels)[0]},); got "
-                         f"{np.shape(mask)}.")
+    m = None
+    if mask is not None:
+        m = jnp.asarray(mask)[None]
+        if m.shape[1:] != (np.shape(pixels)[0],):
+            raise ValueError(f"solve_pose: mask must have shape ({np.shape(pixels)[0]},); got "
+                             f"{np.shape(mask)}.")
     if init is not None and (not isinstance(init, Pose) or init.batch_shape != ()):
         raise TypeError("solve_pose: init must be an unbatched Pose.")
     return solve_sequence(body, pixels_arr[None], geometry, mask=m, init=init,

@@ -3,7 +3,10 @@ says what to do; data problems inside a batch become per-frame statuses instead.
 
 from __future__ import annotations
 
+from typing import Any, Literal, overload
+
 import jax
+import jax.core
 import jax.numpy as jnp
 import numpy as np
 
@@ -50,6 +53,14 @@ def as_float_array(x, name: str, dtype=None):
         raise TypeError(f"{name} must hold real numbers; got dtype {x.dtype}.")
     arr = jnp.asarray(x)
     return arr.astype(compute_dtype(arr.dtype) if dtype is None else dtype)
+
+
+@overload
+def check_positive_scalar(value, name: str, allow_none: Literal[False]) -> Any: ...
+
+
+@overload
+def check_positive_scalar(value, name: str, allow_none: bool = True) -> Any | None: ...
 
 
 def check_positive_scalar(value, name: str, allow_none: bool = True):

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
+import jax.core
 import jax.numpy as jnp
 import numpy as np
-from scipy.spatial import cKDTree
+from jax.typing import ArrayLike
+from scipy.spatial import cKDTree  # pyright: ignore[reportAttributeAccessIssue]
 
 
 class CoplanarMarkersWarning(UserWarning):
@@ -39,7 +42,8 @@ class RigidBody(eqx.Module):
     radius_mm: jnp.ndarray
     name: str = eqx.field(static=True)
 
-    def __init__(self, markers_mm, radius_mm=0.5, name: str = "", *, coplanar_tolerance=0.05):
+    def __init__(self, markers_mm, radius_mm: ArrayLike | Sequence[float] = 0.5, name: str = "",
+                 *, coplanar_tolerance=0.05):
         m = jnp.asarray(markers_mm)
         if not jnp.issubdtype(m.dtype, jnp.floating):
             m = m.astype(jnp.result_type(float))

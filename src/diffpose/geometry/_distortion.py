@@ -35,8 +35,10 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax
+import jax.core
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import ArrayLike
 
 from ._xray import camera_matrix
 
@@ -121,7 +123,8 @@ class BrownConrady(eqx.Module):
     parameter_names = ("k1", "k2", "k3", "p1", "p2")
     coordinates = "normalised"
 
-    def __init__(self, k1=0.0, k2=0.0, k3=0.0, p1=0.0, p2=0.0):
+    def __init__(self, k1: ArrayLike = 0.0, k2: ArrayLike = 0.0, k3: ArrayLike = 0.0,
+                 p1: ArrayLike = 0.0, p2: ArrayLike = 0.0):
         vals = [_as_float(v) for v in (k1, k2, k3, p1, p2)]
         dtype = jnp.result_type(*vals)
         for name, v in zip(self.parameter_names, vals, strict=True):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax
+import jax.core
 import jax.numpy as jnp
 import numpy as np
 
@@ -145,9 +146,9 @@ class XrayGeometry(eqx.Module):
                 raise TypeError(f"{where}: pixel_spacing_mm must hold numbers (mm); got dtype "
                                 f"{ps.dtype}.")
         rows, cols = _image_shape(shape, where)
-        spacing = jnp.broadcast_to(jnp.asarray(pixel_spacing_mm, dtype=jnp.float64 if
-                                               jax.config.jax_enable_x64 else jnp.float32),
-                                   (2,))
+        x64 = jax.config.jax_enable_x64  # pyright: ignore[reportAttributeAccessIssue]
+        spacing = jnp.broadcast_to(
+            jnp.asarray(pixel_spacing_mm, dtype=jnp.float64 if x64 else jnp.float32), (2,))
         if principal_point_px is None:
             pp = jnp.array([(cols - 1) / 2.0, (rows - 1) / 2.0], dtype=spacing.dtype)
         else:
