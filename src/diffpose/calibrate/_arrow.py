@@ -60,7 +60,7 @@ class ArrowLinearSolver(lx.AbstractLinearSolver):
         # without rows (a zero increment).
         empty = jnp.sum(a**2, axis=(1, 2)) == 0
         lam = jnp.zeros((), dtype)
-        if damped:
+        if sqrt_lam is not None:  # damped
             # λ → ∞ (optimistix' "no step") would overflow; the step is ~0 either way.
             lam = jnp.minimum(sqrt_lam**2, jnp.asarray(1e100 if dtype == jnp.float64 else 1e30,
                                                        dtype))

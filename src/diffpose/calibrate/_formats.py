@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import NoReturn, overload
 
 import jax.numpy as jnp
 import numpy as np
@@ -118,7 +119,7 @@ class _Reader:
     def __init__(self, path):
         self.path = str(path)
 
-    def fail(self, problem: str):
+    def fail(self, problem: str) -> NoReturn:
         raise ValueError(f"{self.path}: {problem}")
 
     def get(self, d: dict, key: str, where: str):
@@ -129,7 +130,7 @@ class _Reader:
         return d[key]
 
     def numbers(self, value, shape, name: str, allow_null: bool = False) -> np.ndarray:
-        def bad():
+        def bad() -> NoReturn:
             dims = " x ".join("k" if s < 0 else str(s) for s in shape)
             self.fail(f"'{name}' must be {dims} numbers"
                       f"{' (or null)' if allow_null else ''}; got {json.dumps(value)[:80]}.")
@@ -158,7 +159,14 @@ class _Reader:
             self.fail(f"'{name}' must be a list of {k} true/false values.")
         return np.asarray(value, bool)
 
-    def scalar(self, d, key, where, kind=float):
+    @overload
+    def scalar(self, d, key, where, kind: type[bool]) -> bool: ...
+    @overload
+    def scalar(self, d, key, where, kind: type[int]) -> int: ...
+    @overload
+    def scalar(self, d, key, where, kind: type[float] = ...) -> float: ...
+
+    def scalar(self, d, key, where, kind: type = float):
         v = self.get(d, key, where)
         if kind is bool:
             if not isinstance(v, bool):
@@ -180,7 +188,7 @@ class _Reader:
                       f"{json.dumps(shape)}.")
         try:
             return XrayGeometry(*(jnp.asarray(vals[n]) for n, _ in _GEOMETRY_VECTORS),
-                                tuple(shape))
+                                shape=tuple(shape))
         except (TypeError, ValueError) as err:
             self.fail(f"'{where}' is not a valid geometry: {err}")
 

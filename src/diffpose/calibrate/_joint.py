@@ -41,6 +41,7 @@ covariance follows through `M(θ)`.
 from __future__ import annotations
 
 import numbers
+from typing import cast
 
 import equinox as eqx
 import jax
@@ -371,8 +372,8 @@ def refine_jointly(geometry: XrayGeometry, body: RigidBody, pixels, *, prior=Non
     elif not isinstance(init, PoseFit) or init.pose.batch_shape != (num,):
         raise TypeError(f"refine_jointly: init must be the PoseFit of solve_sequence over the "
                         f"same {num} frames.")
-    sigma = float(init.sigma_px) if sigma_px is None else check_positive_scalar(sigma_px,
-                                                                                "sigma_px")
+    sigma = float(init.sigma_px) if sigma_px is None else cast(
+        float, check_positive_scalar(sigma_px, "sigma_px"))
     if not (np.isfinite(sigma) and sigma > 0):
         raise ValueError("refine_jointly: the noise level could not be estimated from init; pass "
                          "sigma_px.")

@@ -65,6 +65,7 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 
@@ -78,7 +79,7 @@ ROTATION_TOLERANCE = 1e-6
 _SPLIT = re.compile(r"[,;\s]+")
 
 
-def _fail(path, problem: str):
+def _fail(path, problem: str) -> NoReturn:
     raise ValueError(f"{path}: {problem}")
 
 

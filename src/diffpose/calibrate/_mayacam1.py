@@ -22,11 +22,12 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 
 
-def _fail(path, problem):
+def _fail(path, problem) -> NoReturn:
     raise ValueError(f"{path}: {problem}")
 
 

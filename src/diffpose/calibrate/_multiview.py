@@ -160,7 +160,7 @@ class _Problem(eqx.Module):
     points: jnp.ndarray
     pixels: jnp.ndarray
     weights: jnp.ndarray
-    distortion: object
+    distortion: BrownConrady | IntensifierDistortion | None
     num_intrinsic: int = eqx.field(static=True)
 
 

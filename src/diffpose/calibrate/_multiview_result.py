@@ -7,7 +7,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import Pose, XrayGeometry
+from ..geometry import BrownConrady, IntensifierDistortion, Pose, XrayGeometry
 
 
 class MultiViewCalibration(eqx.Module):
@@ -38,10 +38,10 @@ class MultiViewCalibration(eqx.Module):
     """
 
     geometry: XrayGeometry
-    distortion: object
+    distortion: BrownConrady | IntensifierDistortion | None
     poses: Pose
     initial_geometry: XrayGeometry
-    initial_distortion: object
+    initial_distortion: BrownConrady | IntensifierDistortion | None
     residuals_px: jnp.ndarray
     visible: jnp.ndarray
     used: jnp.ndarray

@@ -128,7 +128,7 @@ def geometry_from_theta(theta, ref: Reference, free_aspect: bool, shape) -> Xray
     origin = source + sid * n - pp[0] * spacing[0] * u - pp[1] * spacing[1] * v
     dtype = ref.source.dtype
     return XrayGeometry(*(jnp.asarray(a, dtype) for a in (source, origin, u, v, spacing)),
-                        shape)
+                        shape=shape)
 
 
 class RefineResult(eqx.Module):

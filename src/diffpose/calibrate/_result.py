@@ -139,7 +139,7 @@ class Calibration(eqx.Module):
         out = np.flatnonzero(np.asarray(self.outliers))
         dist = np.asarray(self.residual_distance_px, np.float64)
         if out.size:
-            items = ", ".join(f"{self.marker_label(i)} ({dist[i]:.3g} px"
+            items = ", ".join(f"{self.marker_label(int(i))} ({dist[i]:.3g} px"
                               f"{'' if bool(self.used[i]) else ', rejected'})" for i in out)
             lines.append(f"  outliers          {out.size} above "
                          f"{float(self.outlier_threshold_px):.3g} px: {items}")

@@ -26,9 +26,11 @@ transmitted intensity).
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 
 __all__ = ["DetectionParams", "Detections", "detect_markers", "detect_blobs", "log_kernel"]
 
@@ -216,7 +218,7 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
         sv = np.full((s, k, s + 1), -np.inf, np.float32)
         sv[:, :, :s] = sharp.transpose(1, 0, 2)
         num, labels, stats = _split_components(num, labels, stats, sv.reshape(s, -1), radii, s)
-    flat = labels.ravel()
+    flat = cast("npt.NDArray[np.int32]", labels).ravel()  # CV_32S labels
     vals = np.zeros((s, k, s + 1), np.float32)
     vals[:, :, :s] = win.transpose(1, 0, 2)
     vals = vals.ravel()
@@ -412,7 +414,7 @@ def detect_markers(image, predicted_px, radius_px, *, params: DetectionParams | 
             done[m] = True
             cent[m] = (u, v)
             area[m], mean[m], score[m] = c_area[k], c_mean[k], sc[k]
-            taken.append((u, v, max(radii[m], 1.0)))
+            taken.append((u, v, float(max(radii[m], 1.0))))
     if params.centroid == "fit" and np.any(done):
         # the profile fit for the chosen blobs only (the ranking above used the component
         # centroids; the fit moves a centroid by a fraction of a pixel)

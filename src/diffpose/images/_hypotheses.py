@@ -7,11 +7,13 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+from typing import cast
 
 import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpy.typing as npt
 
 from ..estimate import initial_pose
 from ..geometry import Pose, RigidBody, XrayGeometry, project
@@ -243,6 +245,7 @@ def _owner_map(ideal, ok, shape, step=64):
     site[vv, uu] = 0
     _, lab = cv2.distanceTransformWithLabels(site, cv2.DIST_L2, cv2.DIST_MASK_PRECISE,
                                              labelType=cv2.DIST_LABEL_PIXEL)
+    lab = cast("npt.NDArray[np.int32]", lab)  # CV_32S labels
     lut = np.full(int(lab.max()) + 1, -1, np.int32)
     lut[lab[vv, uu]] = good
     return lut[lab], lo.astype(np.float64)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 import sys
 import warnings
-from typing import Mapping, Sequence
+from typing import Mapping, Sequence, cast
 
 import numpy as np
 
@@ -58,8 +58,8 @@ class _BodyState:
         self.radius_mm = np.asarray(body.radius_mm, np.float64)
         self.markers = np.asarray(body.markers_mm, np.float64)
         self.centroid_body = self.markers.mean(axis=0)
-        self.last = None  # (frame, quat, trans, R, world (n,3))
-        self.before = None
+        self.last: tuple | None = None  # (frame, quat, trans, R, world (n,3))
+        self.before: tuple | None = None
         self.area = np.full(self.n, np.nan)
         self.intensity = np.full(self.n, np.nan)
         self.centroids = np.full((num_frames, self.n, 2), np.nan)
@@ -90,7 +90,7 @@ class _Tracker:
 
     def predict(self, st: _BodyState, f):
         """Predicted world markers (eq. 4 generalised to uneven gaps), init pose."""
-        f1, q1, t1, r1, x1 = st.last
+        f1, q1, t1, r1, x1 = cast(tuple, st.last)  # called once the body has a pose
         x = x1
         if st.before is not None and f - f1 <= self.params.max_extrapolation_frames:
             f0, _, _, _, x0 = st.before
@@ -305,7 +305,7 @@ class _Tracker:
             q, t = r["quat"], r["trans"]
             pred, _ = self.to_image(r["world"])
             px = self._assign(pred, blobs, max(3.0 * p.max_rms_px + 2.0, 3.0))
-        return self.remeasure(img, st, f, q, t, r["world"])
+        return self.remeasure(img, st, f, q, t, cast(dict, r)["world"])  # the loop ran
 
     def remeasure(self, img, st, f, q, t, world):
         """After a full-frame match: the beads measured in normal windows around the matched
@@ -386,7 +386,7 @@ class _Tracker:
         first = dist
         dropped = []
         for _ in range(max(self.params.drop_outliers, 2) + 1):
-            if r is not None and np.nanmax(np.where(use, dist, np.nan)) <= tol:
+            if r is not None and dist is not None and np.nanmax(np.where(use, dist, np.nan)) <= tol:
                 for text in dropped:  # only once the rest is known to be consistent
                     warnings.warn(text, InitialPositionWarning, stacklevel=4)
                 return r, use
@@ -397,7 +397,7 @@ class _Tracker:
                 m2 = use.copy()
                 m2[i] = False
                 r2, d2 = self._click_fit(st, clicks, m2)
-                if r2 is None:
+                if r2 is None or d2 is None:
                     continue
                 worst = float(np.nanmax(np.where(m2, d2, np.nan)))
                 if best is None or worst < best[0]:

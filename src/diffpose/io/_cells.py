@@ -9,6 +9,7 @@ import csv
 import math
 import os
 import re
+from typing import NoReturn
 
 import numpy as np
 
@@ -16,7 +17,7 @@ _SPLIT_WS = re.compile(r"[,\s]+")
 
 
 def fail(path: str, problem: str, line: int | None = None, column: int | None = None,
-         label: str | None = None):
+         label: str | None = None) -> NoReturn:
     """Raise a ValueError `"<path>: line L, column C (label): problem"`."""
     where = path
     if line is not None:

@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 import pydicom
 import pydicom.errors
-from pydicom.dataset import Dataset
-from pydicom.pixels import as_pixel_options, get_decoder, pixel_array
-from pydicom.pixels.utils import get_expected_length
+from pydicom.dataset import Dataset, FileMetaDataset
+from pydicom.pixels.decoders.base import get_decoder
+from pydicom.pixels.utils import as_pixel_options, get_expected_length, pixel_array
 from pydicom.uid import (
     UID,
     DeflatedExplicitVRLittleEndian,
@@ -171,7 +171,7 @@ def _layout(path: str) -> _Layout:
                 if implicit
                 else (ExplicitVRLittleEndian if little else ExplicitVRBigEndian)
             )
-            ds.file_meta = pydicom.dataset.FileMetaDataset()
+            ds.file_meta = FileMetaDataset()
             ds.file_meta.TransferSyntaxUID = tsyntax
         if not tsyntax:
             raise _error(path, "DICOM file meta has no TransferSyntaxUID; cannot decode pixels")
@@ -388,7 +388,7 @@ def _frame_reader(layout: _Layout, plan: _Pixels) -> Callable[[int], np.ndarray]
         try:
             with open(layout.path, "rb") as f:
                 f.seek(layout.value_offset + i * frame_bytes)
-                got = f.readinto(memoryview(out).cast("B"))
+                got = f.readinto(out.data.cast("B"))
         except OSError as exc:
             raise _error(layout.path, f"cannot read frame {i} ({exc})") from None
         if got != frame_bytes:
@@ -444,9 +444,11 @@ def _assemble(
         read = readers[0]
     else:
 
-        def read(i: int) -> np.ndarray:
+        def read_series(i: int) -> np.ndarray:
             j = int(np.searchsorted(starts, i, side="right") - 1)
             return readers[j](i - int(starts[j]))
+
+        read = read_series
 
     frames = LazyFrames(
         n_total,

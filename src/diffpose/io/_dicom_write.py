@@ -16,10 +16,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pydicom
+from pydicom.datadict import tag_for_keyword
 from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.encaps import encapsulate, encapsulate_extended
-from pydicom.pixels import get_encoder
+from pydicom.pixels.encoders.base import get_encoder
 from pydicom.uid import (
     JPEG2000,
     PYDICOM_IMPLEMENTATION_UID,
@@ -379,7 +379,7 @@ def write_dicom(
         else:
             ds.LossyImageCompression = "00"
     for keyword, value in (extra_tags or {}).items():
-        if not pydicom.datadict.tag_for_keyword(keyword):
+        if not tag_for_keyword(keyword):
             raise ValueError(f"extra_tags: {keyword!r} is not a DICOM keyword")
         setattr(ds, keyword, value)
     out = Path(path)

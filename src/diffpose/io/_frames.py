@@ -203,12 +203,12 @@ class LazyFrames:
             return np.asarray(self)
         rest: tuple[Any, ...] = ()
         if isinstance(key, tuple):
-            if not key:
-                return np.asarray(self)
             if any(k is Ellipsis for k in key):
                 raise IndexError("Ellipsis is not supported when indexing LazyFrames")
             if len(key) > 3:
                 raise IndexError(f"too many indices for a (T, H, W) sequence: {len(key)}")
+            if not key:
+                return np.asarray(self)
             key, rest = key[0], key[1:]
         which = self._frame_indices(key)
         if isinstance(which, int):

@@ -42,6 +42,7 @@ import math
 import os
 import re
 from collections.abc import Iterator, Mapping, Sequence
+from typing import cast
 
 import numpy as np
 
@@ -191,6 +192,7 @@ def _parse_2d_header(path, no, cells):
             if m is None or m.group("axis") != axis:
                 fail(path, f"expected a column named <marker>_cam<j>_{axis}; got "
                            f"{cells[j]!r}.", no, n_offset + j + 1, cells[j])
+        mx, my = cast("re.Match[str]", mx), cast("re.Match[str]", my)  # both checked above
         name, cam = mx.group("name").strip(), int(mx.group("cam"))
         if my.group("name").strip() != name or int(my.group("cam")) != cam:
             fail(path, f"{cells[k]!r} is not followed by its _Y column (got {cells[k + 1]!r}).",
@@ -476,16 +478,17 @@ def read_xmalab_points3d(path, *, markers: Sequence[str] | None = None,
     off = 1 if has_frame else 0
     for k in range(0, len(cells), 3):
         ms = [_COL3D.match(c) for c in cells[k:k + 3]]
+        m0 = cast("re.Match[str]", ms[0])  # checked first (j = 0) in the loop
         for j, (m, axis) in enumerate(zip(ms, "XYZ")):
-            if m is None or m.group("axis") != axis or m.group("name") != ms[0].group("name") \
-                    or m.group("hz") != ms[0].group("hz"):
+            if m is None or m.group("axis") != axis or m.group("name") != m0.group("name") \
+                    or m.group("hz") != m0.group("hz"):
                 fail(path, f"expected <marker>_{axis} after {cells[k]!r}; got "
                            f"{cells[k + j]!r}.", no0, off + k + j + 1, cells[k + j])
-        name = ms[0].group("name")
+        name = m0.group("name")
         if name in names:
             fail(path, f"marker {name!r} appears twice.", no0, off + k + 1, cells[k])
         names.append(name)
-        hz.add(ms[0].group("hz"))
+        hz.add(m0.group("hz"))
     if len(hz) > 1:
         fail(path, f"the header mixes filter cut-offs {sorted(str(h) for h in hz)}.", no0)
     cutoff = next(iter(hz))

@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -152,7 +152,8 @@ def read_image_stack(paths: list[str], *, invert: bool | None = None) -> Radiogr
                 size = (int(im.size[1]), int(im.size[0]))  # pillow size is (width, height)
                 if shape is None:
                     shape, mode0 = size, mode
-                elif size != shape or np.dtype(_MODE_DTYPE[mode]) != np.dtype(_MODE_DTYPE[mode0]):
+                elif size != shape or np.dtype(_MODE_DTYPE[mode]) != np.dtype(
+                        _MODE_DTYPE[cast(str, mode0)]):  # mode0 is set with shape
                     where = f"page {k} is" if n_pages > 1 else "image is"
                     raise RadiographReadError(
                         path,

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import threading
+from typing import cast
 
 import numpy as np
 
@@ -162,7 +163,7 @@ def invert_radiographs(rad: Radiographs, invert: bool | None) -> Radiographs:
     """Videos and CINE files have no MONOCHROME1: only `invert=True` flips (`max - value`)."""
     if not invert:
         return rad
-    frames = rad.frames
+    frames = cast(LazyFrames, rad.frames)  # read_video and read_cine give LazyFrames
     top = np.iinfo(frames.dtype).max
 
     def read(k):

@@ -25,6 +25,7 @@ import dataclasses
 import os
 import re
 from collections.abc import Mapping, Sequence
+from typing import cast
 
 import numpy as np
 
@@ -88,6 +89,7 @@ def read_xmalab_transforms(path, *, units: str = "mm", names: Sequence[str] | No
                         m.group("name") != first.group("name"):
                     fail(path, f"expected <body>_{TRANSFORM_LABELS[j]}; got {cells[k + j]!r}.",
                          no0, off + k + j + 1, cells[k + j])
+            first = cast("re.Match[str]", first)  # checked in the loop
             if first.group("name") in bodies:
                 fail(path, f"body {first.group('name')!r} appears twice.", no0, off + k + 1)
             bodies.append(first.group("name"))
@@ -247,16 +249,17 @@ def read_pose_sd(path) -> dict[str, dict[str, np.ndarray]]:
     out = {}
     for k in range(0, len(cells), 6):
         ms = [pat.match(c) for c in cells[k:k + 6]]
+        m0 = cast("re.Match[str]", ms[0])  # checked first (j = 0) in the loop
         for j, m in enumerate(ms):
-            if m is None or m.group("key") != SD_KEYS[j] or m.group("name") != ms[0].group(
+            if m is None or m.group("key") != SD_KEYS[j] or m.group("name") != m0.group(
                     "name") or (j < 3) != (m.group("unit") == "deg"):
                 fail(path, f"expected <body>_sd_{SD_KEYS[j]}_<unit>; got {cells[k + j]!r}.",
                      no0, off + k + j + 1)
         body = {}
-        for j, m in enumerate(ms):
+        for j, m in enumerate(cast("list[re.Match[str]]", ms)):  # all checked above
             col = table[:, k + j]
             body[SD_KEYS[j]] = np.radians(col) if j < 3 else col * unit_scale_mm(m.group("unit"))
-        out[ms[0].group("name")] = body
+        out[m0.group("name")] = body
     return out
 
 
