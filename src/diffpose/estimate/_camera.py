@@ -6,7 +6,8 @@ Performance note: everything here is written as scalar-component arithmetic on `
 with sums over markers unrolled in Python (`usum`). XLA's CPU backend runs a reduction over a
 small axis roughly 20× slower than the same sum written as elementwise additions (measured:
 27 reductions of 8 × 10,000 values take 11 ms as `sum(axis=0)` and 0.6 ms unrolled), and tiny
-batched matrix products behave the same way. The maths is the ordinary pinhole model.
+batched matrix products behave the same way. The maths is the ordinary pinhole model, taken
+from `diffpose.geometry.projection` (its component form); what is here is the pose's part.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from ..geometry import Pose, XrayGeometry
+from ..geometry.projection import camera_entries, pinhole_entries, pinhole_gradient_entries
 from ..geometry.so3 import rotation_entries
 
 MIN_DEPTH_MM = 1e-3
@@ -33,7 +35,8 @@ def usum(values):
 
 
 class Camera(eqx.Module):
-    """`uv = pp + f * c_xy / c_z` with `c = frame @ (p - source)`: an `XrayGeometry` unpacked."""
+    """`uv = pp + f * c_xy / c_z` with `c = frame @ (p - source)`: an `XrayGeometry` unpacked
+    for the projection kernel of `diffpose.geometry.projection`."""
 
     frame: jnp.ndarray  # rows: detector u, detector v, detector normal
     source: jnp.ndarray
@@ -88,22 +91,14 @@ def linearise(pose: Pose, markers, pixels, weights, cam: Camera) -> Linearisatio
     a step that moves markers behind the source is always rejected by a decrease test.
     """
     r = rotation_entries(pose.quaternion_wxyz)
-    t = pose.translation_mm - cam.source
+    t = pose.translation_mm
     bx, by, bz = markers[:, 0], markers[:, 1], markers[:, 2]
     rb = [r[i][0] * bx + r[i][1] * by + r[i][2] * bz for i in range(3)]  # R b (world axes)
-    p = [rb[i] + t[i] for i in range(3)]
-    fr = cam.frame
-    c = [fr[k, 0] * p[0] + fr[k, 1] * p[1] + fr[k, 2] * p[2] for k in range(3)]
-    front = c[2] > MIN_DEPTH_MM
-    iz = 1.0 / jnp.where(front, c[2], 1.0)
-    x, y = c[0] * iz, c[1] * iz
-    w = weights * front
-    ru = jnp.where(front, cam.pp[0] + cam.f[0] * x - pixels[:, 0], BEHIND_PENALTY_PX) * weights
-    rv = jnp.where(front, cam.pp[1] + cam.f[1] * y - pixels[:, 1], BEHIND_PENALTY_PX) * weights
-    # d u / d p = f_u/z (F_0 - x F_2), d v / d p = f_v/z (F_1 - y F_2)
-    su, sv = cam.f[0] * iz * w, cam.f[1] * iz * w
-    gu = [su * (fr[0, k] - x * fr[2, k]) for k in range(3)]
-    gv = [sv * (fr[1, k] - y * fr[2, k]) for k in range(3)]
+    c = camera_entries(cam.frame, cam.source, rb[0] + t[0], rb[1] + t[1], rb[2] + t[2])
+    u, v, front, x, y, iz = pinhole_entries(c, cam.pp, cam.f, MIN_DEPTH_MM)
+    ru = jnp.where(front, u - pixels[:, 0], BEHIND_PENALTY_PX) * weights
+    rv = jnp.where(front, v - pixels[:, 1], BEHIND_PENALTY_PX) * weights
+    gu, gv = pinhole_gradient_entries(cam.frame, cam.f, x, y, iz, weights * front)
 
     # p = exp(δω) R b + t + δt: d/dδω of g·p is (R b) × g, d/dδt is g.
     def rows(g):

@@ -27,6 +27,7 @@ import optimistix as optx
 from jax.custom_derivatives import SymbolicZero
 
 from ..geometry import Pose, RigidBody, XrayGeometry
+from ..geometry.projection import pinhole_entries
 from ..geometry.so3 import left_jacobian_apply
 from ._camera import Camera, gauss_newton, linearise, spd_inverse_lists, usum
 from ._fit import PoseFit
@@ -106,8 +107,9 @@ def _canonical_pixels(markers, cam: Camera):
     """Pixels of the body 1 m in front of the source: a harmless stand-in for frames that have
     too few markers, so that no NaN or division by zero enters their (discarded) solve."""
     z = jnp.array([0.0, 0.0, 1000.0], markers.dtype)
-    c = markers - jnp.mean(markers, axis=0) + z
-    return cam.pp + cam.f * c[:, :2] / c[:, 2:3]
+    c = markers - jnp.mean(markers, axis=0) + z  # camera coordinates
+    u, v, _, _, _, _ = pinhole_entries((c[:, 0], c[:, 1], c[:, 2]), cam.pp, cam.f, 0.0)
+    return jnp.stack([u, v], axis=-1)
 
 
 def _refined_hypotheses(markers, axes, px, w, cam, gn_steps, init=None, mirror=False):

@@ -1,6 +1,7 @@
 """Geometry: X-ray projection, rigid poses, sparse bodies and distortion models (no estimation
 here)."""
 
+from . import projection as projection
 from . import so3 as so3
 from ._body import CoplanarMarkersWarning as CoplanarMarkersWarning
 from ._body import RigidBody as RigidBody

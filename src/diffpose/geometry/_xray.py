@@ -8,6 +8,8 @@ import jax.core
 import jax.numpy as jnp
 import numpy as np
 
+from .projection import project_points
+
 
 def _concrete(*xs) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in xs)
@@ -229,13 +231,9 @@ def project_with_depth(geometry: XrayGeometry, points_world, min_depth_mm=1e-6):
     the source plane) get `valid = False` and finite placeholder pixels; both the values and the
     gradients stay finite, so solvers can use this inside `jit`.
     """
-    d = jnp.asarray(points_world) - geometry.source_mm
-    frame = geometry.detector_frame()
-    c = jnp.einsum("ij,...j->...i", frame, d)
-    z = c[..., 2]
-    valid = z > min_depth_mm
-    z_safe = jnp.where(valid, z, 1.0)
-    uv = geometry.principal_point_px + geometry.focal_length_px() * c[..., :2] / z_safe[..., None]
+    uv, _, valid = project_points(geometry.detector_frame(), geometry.source_mm,
+                                  geometry.principal_point_px, geometry.focal_length_px(),
+                                  points_world, min_depth_mm)
     return uv, valid
 
 

@@ -129,7 +129,7 @@ def capsule_image(shape, capsules, world_from_body: np.ndarray, geometry_np: dic
     for cap in capsules:
         ends = np.stack([rot @ np.asarray(cap.start_mm) + trans,
                          rot @ np.asarray(cap.end_mm) + trans])
-        px, depth = _project_np(geometry_np, ends)
+        px, depth = project_np(geometry_np, ends)
         mid_depth = float(np.mean(depth))
         if mid_depth <= 0:
             continue
@@ -156,14 +156,20 @@ def capsule_image(shape, capsules, world_from_body: np.ndarray, geometry_np: dic
     return np.maximum(img, 0.0)
 
 
-def _project_np(geometry_np: dict, points_world: np.ndarray):
-    """NumPy perspective projection: `(pixels (…,2), depth (…,))` (see `project`)."""
+def project_np(geometry_np: dict, points_world: np.ndarray):
+    """The renderer's projection: `(pixels (…,2), depth (…,))`, the pinhole map of
+    `diffpose.geometry.projection.project_points` in NumPy (points on or behind the source
+    plane get finite placeholder pixels; their depth says so).
+
+    A NumPy twin for speed: the renderer projects arrays of a new shape for every patch-size
+    bucket and sequence length, and eager JAX compiles each of its operations per new shape
+    (measured: 0.41-0.45 s per new shape against 0.1-0.4 ms here; under `jax.jit` 80 ms per
+    shape). Tested against `project` in `tests/test_radiograph.py`."""
     d = points_world - geometry_np["source"]
     c = d @ geometry_np["frame"].T
     z = c[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = geometry_np["pp"] + geometry_np["focal_uv"] * c[..., :2] / z[..., None]
-    return uv, z
+    zs = np.where(z > 1e-6, z, 1.0)
+    return geometry_np["pp"] + geometry_np["focal_uv"] * c[..., :2] / zs[..., None], z
 
 
 def fit_affine(src_px: np.ndarray, dst_px: np.ndarray) -> np.ndarray:

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..geometry import Pose, RigidBody, XrayGeometry
 from ._anatomy import MU_PER_MM, knee_anatomy
+from ._anatomy import project_np as _project
 from ._imaging import ImagingParams
 from ._knee import KneeSequence, knee_flexion_sequence
 from ._phantoms import (
@@ -30,7 +31,7 @@ from ._phantoms import (
     stylus_phantom,
 )
 from ._radiograph import render_frames
-from ._scene import BeadTruth, SceneBody, _geometry_np, _project
+from ._scene import BeadTruth, SceneBody, _geometry_np
 
 
 @dataclasses.dataclass(frozen=True)

@@ -55,11 +55,12 @@ import numpy as np
 
 from ..geometry import XrayGeometry
 from ._anatomy import capsule_image, fit_affine, static_background
+from ._anatomy import project_np as _project
 from ._distortion import as_distortion_map
 from ._imaging import ImagingParams as ImagingParams
 from ._scene import BeadTruth as BeadTruth
 from ._scene import SceneBody as SceneBody
-from ._scene import _as_scene, _geometry_np, _pose_arrays, _project, _sub_exposure_poses
+from ._scene import _as_scene, _geometry_np, _pose_arrays, _sub_exposure_poses
 
 # Patch half-sizes: every size up to 24 px (little wasted area for the common small beads),
 # coarser above (few large spheres).

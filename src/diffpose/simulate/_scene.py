@@ -147,14 +147,6 @@ def _geometry_np(geometry: XrayGeometry) -> dict:
     return g
 
 
-def _project(g: dict, points: np.ndarray):
-    d = points - g["source"]
-    c = d @ g["frame"].T
-    z = c[..., 2]
-    zs = np.where(z > 1e-6, z, 1.0)
-    return g["pp"] + g["focal_uv"] * c[..., :2] / zs[..., None], z
-
-
 def _pose_arrays(pose: Pose, num_frames: int):
     m = np.asarray(pose.as_matrix(), dtype=np.float64)
     if m.ndim == 2:
