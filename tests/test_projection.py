@@ -103,3 +103,17 @@ def test_renderer_numpy_twin_is_the_projection(tilted_geometry, shape):
     ref_uv, ref_z, _ = project_points(*_parts(g), p)
     np.testing.assert_allclose(uv, ref_uv, atol=1e-9)
     np.testing.assert_allclose(z, ref_z, rtol=1e-12)
+
+
+def test_tracker_host_projection_is_the_projection(tilted_geometry):
+    from diffpose.images._step import FrameSolver
+
+    g = tilted_geometry
+    p = _points(g, 9, seed=6)
+    p[0] = np.asarray(g.source_mm) - 5.0 * np.asarray(g.detector_normal)  # behind the source
+    solver = FrameSolver([np.random.default_rng(0).normal(size=(4, 3))], g)
+    px, z = solver.project(p)
+    ref_uv, ref_z, valid = project_points(*_parts(g), p)
+    assert np.all(np.isnan(px[0])) and not bool(valid[0])
+    np.testing.assert_allclose(px[1:], ref_uv[1:], atol=1e-9)
+    np.testing.assert_allclose(z, ref_z, rtol=1e-12)

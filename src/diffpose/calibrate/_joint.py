@@ -63,6 +63,7 @@ from ..estimate import (
 )
 from ..geometry import Pose, RigidBody, XrayGeometry
 from ..geometry import so3 as _so3
+from ..geometry.projection import project_points
 from ._arrow import ArrowLinearSolver
 from ._joint_result import JointFit
 from ._refine import BASE_NAMES, Reference, geometry_from_theta, unpack
@@ -128,10 +129,9 @@ class _Problem(eqx.Module):
         # Vectorised over frames and markers (not `linearise`'s unrolled arithmetic): the
         # runtime is negligible here and this compiles several times faster.
         world = jnp.einsum("tij,nj->tni", poses.rotation_matrix(), self.markers)
-        cam = (world + (poses.translation_mm - self.ref.source)[:, None, :]) @ self.ref.rotation
-        front = cam[..., 2] > MIN_DEPTH_MM
-        depth = jnp.where(front, cam[..., 2], 1.0)
-        uv = pp + (sid / spacing) * cam[..., :2] / depth[..., None]
+        world = world + poses.translation_mm[:, None, :]
+        uv, _, front = project_points(self.ref.rotation.T, self.ref.source, pp, sid / spacing,
+                                      world, MIN_DEPTH_MM)
         r = jnp.where(front[..., None], uv - self.pixels, BEHIND_PENALTY_PX)
         r = r * self.weights[..., None] * self.inv_sigma
         out = {"frames": r.reshape(r.shape[0], -1)}

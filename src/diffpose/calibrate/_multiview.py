@@ -33,6 +33,7 @@ import numpy as np
 import optimistix as optx
 
 from ..geometry import BrownConrady, IntensifierDistortion, Pose, XrayGeometry
+from ..geometry.projection import camera_entries, pinhole_entries
 from ._linear import geometry_from_parts
 from ._multiview_result import MultiViewCalibration
 from ._multiview_start import _plane, _pnp_start, _zhang_start
@@ -173,18 +174,15 @@ def _unpack(y, pb: _Problem):
 
 def _predict(theta, poses, dist, pb: _Problem):
     world = poses.apply(pb.points)  # (V, N, 3)
-    c = jnp.einsum("ij,vnj->vni", pb.frame, world - pb.source)
-    z = c[..., 2]
-    valid = z > 1e-9
-    z = jnp.where(valid, z, 1.0)
-    xy = c[..., :2] / z[..., None]
+    c = camera_entries(pb.frame, pb.source, world[..., 0], world[..., 1], world[..., 2])
     f, pp = theta[0:2], theta[2:4]
+    u, v, valid, x, y, _ = pinhole_entries(c, pp, f, 1e-9)
     if dist is None:
-        uv = pp + f * xy
-    elif isinstance(dist, BrownConrady):
-        uv = pp + f * dist.distort(xy)
+        uv = jnp.stack([u, v], axis=-1)
+    elif isinstance(dist, BrownConrady):  # lens distortion acts on normalised coordinates
+        uv = pp + f * dist.distort(jnp.stack([x, y], axis=-1))
     else:
-        uv = dist.distort(pp + f * xy)
+        uv = dist.distort(jnp.stack([u, v], axis=-1))
     return uv, valid
 
 

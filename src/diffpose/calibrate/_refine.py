@@ -29,6 +29,7 @@ import numpy as np
 import optimistix as optx
 
 from ..geometry import XrayGeometry
+from ..geometry.projection import project_points
 from ..geometry.so3 import matrix_from_rotvec
 
 BASE_NAMES = ("source_x_mm", "source_y_mm", "source_z_mm", "rotation_x_rad", "rotation_y_rad",
@@ -72,11 +73,9 @@ def unpack(theta, ref: Reference, free_aspect: bool):
 def project_theta(theta, ref: Reference, points, free_aspect: bool):
     """Pixels `(N,2)` of `points (N,3)` and their validity (in front of the source)."""
     source, rotation, pp, sid, spacing = unpack(theta, ref, free_aspect)
-    c = (points - source) @ rotation
-    z = c[:, 2]
-    valid = z > 1e-6
-    z = jnp.where(valid, z, 1.0)
-    return pp + (sid / spacing) * c[:, :2] / z[:, None], valid
+    # the rotation's columns are the detector axes: the projection's frame is its transpose
+    uv, _, valid = project_points(rotation.T, source, pp, sid / spacing, points, 1e-6)
+    return uv, valid
 
 
 def _residuals(y, args):

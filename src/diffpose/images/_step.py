@@ -79,7 +79,14 @@ class FrameSolver:
                 out[:, 17 + 3 * n:])
 
     def project(self, points):
-        """Host-side projection of world points `(…,3)`: `(pixels (…,2), depth (…,))`."""
+        """Host-side projection of world points `(…,3)`: `(pixels (…,2), depth (…,))`, NaN
+        pixels on or behind the source.
+
+        `diffpose.geometry.projection.project_points` in NumPy: the tracking loop projects a
+        few predicted beads per body and frame, with shapes that change as beads come and go;
+        eager JAX would dispatch ~10 operations per call and compile each for every new shape
+        (0.4 s measured), NumPy takes microseconds. Tested against the kernel in
+        `tests/test_projection.py`."""
         c = (np.asarray(points) - self.source) @ self.frame.T
         z = c[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
