@@ -135,7 +135,7 @@ def test_bad_cage_files(files, capsys, tmp_path):
     p = _write(tmp_path / "c5.csv", "\n".join(
         [text[0]] + [r for r in text[1:] if ",control," not in r]) + "\n")
     assert "no 'control' beads" in _bad(files, capsys, cage=p)
-    assert "No such file" in _bad(files, capsys, cage=str(tmp_path / "missing.csv"))
+    assert "missing.csv: no such file" in _bad(files, capsys, cage=str(tmp_path / "missing.csv"))
 
 
 def test_bad_pixel_files(files, capsys, tmp_path):

@@ -94,7 +94,7 @@ def test_body_csv_round_trip_and_errors(tmp_path):
         (tmp_path / name).write_text(text)
         with pytest.raises(ValueError, match=match):
             read_body_csv(tmp_path / name)
-    with pytest.raises(ValueError, match="cannot read"):
+    with pytest.raises(ValueError, match=r"missing\.csv: no such file"):
         read_body_csv(tmp_path / "missing.csv")
 
 

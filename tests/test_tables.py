@@ -10,7 +10,7 @@ from conftest import random_frames
 
 import diffpose as dp
 from diffpose.images import Track, TrackStatus
-from diffpose.io import _tables
+from diffpose.io import _tables, read_csv_rows
 
 
 def _write(path, text):
@@ -72,8 +72,10 @@ def test_bad_body_files_name_file_line_column(tmp_path, text, message):
 
 
 def test_unreadable_files(tmp_path):
-    with pytest.raises(ValueError, match=r"missing\.csv: cannot read the file"):
-        _tables.read_body_csv(tmp_path / "missing.csv")
+    # a missing file is a FileNotFoundError and, like every bad input here, a ValueError
+    for kind in (ValueError, FileNotFoundError):
+        with pytest.raises(kind, match=r"missing\.csv: no such file"):
+            _tables.read_body_csv(tmp_path / "missing.csv")
     binary = tmp_path / "image.csv"
     binary.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe\x00\x80")
     with pytest.raises(ValueError, match=r"image\.csv: not a text \(CSV\) file"):
@@ -133,7 +135,14 @@ def test_bad_initial_files_name_file_line_column(tmp_path, two_bodies, text, mes
 
 def test_rows_and_number(tmp_path):
     path = _write(tmp_path / "t.csv", "# c\na, b\n\n 1 ,\"2, 3\"\n")
-    assert _tables.rows(path) == [(2, ["a", "b"]), (4, ["1", "2, 3"])]
+    assert read_csv_rows(path, comments=True) == (str(path),
+                                                  [(2, ["a", "b"]), (4, ["1", "2, 3"])])
+    assert read_csv_rows(path)[1][0] == (1, ["# c"])  # comments kept unless asked
+    ro = _write(tmp_path / "crlf.csv", "\ufeffa,b\r\n,\r\n1,2\r\n")  # BOM, CRLF, empty row
+    assert read_csv_rows(ro) == (str(ro), [(1, ["a", "b"]), (2, ["", ""]), (3, ["1", "2"])])
+    multi = _write(tmp_path / "multi.csv", 'a,b\n1,"two\nlines"\n')
+    with pytest.raises(ValueError, match=r"multi\.csv: quoted cells spanning several lines"):
+        read_csv_rows(multi)
     assert _tables.number(path, 4, "a", "1.5") == 1.5
     with pytest.raises(ValueError, match=r"t\.csv: line 4: speed = 'fast' is not a number"):
         _tables.number(path, 4, "speed", "fast")

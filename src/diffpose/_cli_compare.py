@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
-from .io import csv_rows as _rows
+from .io import read_csv_rows
 
 if TYPE_CHECKING:
     from .geometry import XrayGeometry
@@ -131,7 +131,7 @@ def _detect_format(path):
     ext = os.path.splitext(path)[1].lower()
     if ext == ".tra":
         return "tra"
-    first = _rows(path)[0][1]
+    first = read_csv_rows(path, comments=True)[1][0][1]
     header = {c.lower() for c in first}
     if header & {"rx_rad", "qw"}:
         return "diffpose"
@@ -139,7 +139,7 @@ def _detect_format(path):
 
 
 def _read_diffpose(path, body):
-    table = _rows(path)
+    table = read_csv_rows(path, comments=True)[1]
     no0, header = table[0]
     names = [h.lower() for h in header]
     col = {n: i for i, n in enumerate(names)}

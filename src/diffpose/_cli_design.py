@@ -24,8 +24,7 @@ import os
 import sys
 
 from .io import csv_number as _finite
-from .io import csv_rows as _rows
-from .io import read_markers_csv
+from .io import read_csv_rows, read_markers_csv
 
 KNEE_SID_MM = 1100.0
 KNEE_PIXEL_MM = 0.2
@@ -123,7 +122,7 @@ def read_poses_csv(path, body: str | None = None):
 
     from .geometry import Pose
 
-    rows = _rows(path)
+    rows = read_csv_rows(path, comments=True)[1]
     no0, first = rows[0]
     header = [h.lower() for h in first]
     missing = [c for c in POSE_COLUMNS if c not in header]

@@ -300,11 +300,10 @@ def _isnum(text) -> bool:
 
 
 def _diffpose_body(path, name):
-    from .io import csv_rows as rows
-    from .io import read_body_csv
+    from .io import read_body_csv, read_csv_rows
 
     body = read_body_csv(path, name=name)
-    table = rows(path)
+    table = read_csv_rows(path, comments=True)[1]
     header = [c.lower() for c in table[0][1]]
     col = next((header.index(k) for k in ("label", "marker", "name") if k in header), None)
     if col is None:

@@ -33,7 +33,6 @@ and writes its outputs all together or not at all, with a `run.json` last (see d
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 import os
 import sys
@@ -286,30 +285,20 @@ def _read_csv(path, columns):
     ignored; blank lines and lines starting with `#` are skipped. Errors are ValueErrors naming
     the file (and line).
     """
-    with open(path, newline="", encoding="utf-8-sig") as f:
-        lines = [(no, line) for no, line in enumerate(f, start=1)
-                 if line.strip() and not line.lstrip().startswith("#")]
-    if not lines:
-        raise ValueError(f"{path}: the file is empty; expected a header line "
-                         f"{','.join(columns)} and one row per bead.")
-    reader = csv.reader([line for _, line in lines], skipinitialspace=True)
-    try:
-        table = list(reader)
-    except csv.Error as err:
-        raise ValueError(f"{path}: not a valid CSV file ({err}).") from None
-    if len(table) != len(lines):
-        raise ValueError(f"{path}: quoted fields spanning several lines are not supported.")
-    header = [h.strip().lower() for h in table[0]]
+    from .io import read_csv_rows
+
+    table = read_csv_rows(path, comments=True)[1]
+    header_no, header = table[0][0], [h.lower() for h in table[0][1]]
     missing = [c for c in columns if c not in header]
     if missing:
-        raise ValueError(f"{path}: line {lines[0][0]}: missing column(s) "
+        raise ValueError(f"{path}: line {header_no}: missing column(s) "
                          f"{', '.join(missing)}; the header must name {','.join(columns)} "
                          f"(found: {','.join(h for h in header if h) or 'nothing'}).")
     index = {c: header.index(c) for c in columns}
     rows = []
-    for (no, _), cells in zip(lines[1:], table[1:], strict=True):
+    for no, cells in table[1:]:
         cells = cells + [""] * (len(header) - len(cells))
-        rows.append((no, {c: cells[i].strip() for c, i in index.items()}))
+        rows.append((no, {c: cells[i] for c, i in index.items()}))
     if not rows:
         raise ValueError(f"{path}: no data rows after the header.")
     return rows

@@ -7,9 +7,8 @@ Host-side NumPy code (pydicom, pillow); nothing here is traced by JAX.
 
 # Names imported as `name as name` are the public API; the plain imports are for the
 # application layer (the command line's CSV tables: bodies, first-frame clicks, tracks, marker
-# layouts, and two cell-level readers: `csv_rows` skips `#` comment lines and reports an
-# unreadable file as ValueError, `read_csv_rows` keeps every non-blank line and raises
-# FileNotFoundError; one CSV layer is open work, issue 14), left out of the API reference.
+# layouts, and the one CSV reader every table goes through, `read_csv_rows`), left out of the
+# API reference.
 from ..calibrate import read_mayacam as read_mayacam
 from ..calibrate import write_mayacam as write_mayacam
 from ._autoscoper import read_tra as read_tra
@@ -43,7 +42,6 @@ from ._tables import (
     write_initial_csv,
     write_track_csv,
 )
-from ._tables import rows as csv_rows
 from ._undistortion import LookupDistortion as LookupDistortion
 from ._undistortion import read_xmalab_undistortion as read_xmalab_undistortion
 from ._video import read_video as read_video

@@ -1,6 +1,9 @@
-"""Reading numeric CSV tables cell by cell with errors that name the file, line and column.
+"""The package's one CSV reader, and numeric cells with errors that name the file, line and
+column.
 
-Shared by the XMALab, DeepLabCut and Autoscoper readers. Host-side NumPy only.
+Every CSV the package reads goes through `read_rows`: the XMALab, DeepLabCut and Autoscoper
+readers, the command line's tables (bodies, clicks, tracks, cages, marker layouts) and its
+pose files. Host-side NumPy only.
 """
 
 from __future__ import annotations
@@ -27,26 +30,40 @@ def fail(path: str, problem: str, line: int | None = None, column: int | None = 
     raise ValueError(f"{where}: {problem}")
 
 
-def read_rows(path) -> tuple[str, list[tuple[int, list[str]]]]:
-    """`(path, [(line_no, cells)])` of a comma-separated file; blank lines skipped, cells
-    stripped, a UTF-8 byte-order mark and CRLF line ends accepted."""
+class MissingFileError(FileNotFoundError, ValueError):
+    """A CSV file that does not exist: a `FileNotFoundError`, and a `ValueError` like every
+    other bad input the CSV layer reports."""
+
+
+def read_rows(path, *, comments: bool = False) -> tuple[str, list[tuple[int, list[str]]]]:
+    """`(path, [(line_no, cells)])` of a comma-separated file.
+
+    Blank lines are skipped (and, with `comments`, lines whose first non-blank character is
+    `#`); a line of empty cells (`,,`) is a row; cells are stripped; a UTF-8 byte-order mark
+    and CRLF line ends are accepted; a quoted cell may follow a comma and spaces. Line numbers
+    are the file's own (1-based). Errors name the file: `MissingFileError` when it does not
+    exist, `ValueError` when it cannot be read, is not text, is not valid CSV (quoted cells
+    spanning lines included) or has no rows."""
     path = os.fspath(path)
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"{path}: no such file")
+        raise MissingFileError(f"{path}: no such file")
     try:
         with open(path, newline="", encoding="utf-8-sig") as f:
             text = f.read()
     except UnicodeDecodeError:
         fail(path, "not a text (CSV) file.")
-    out = []
-    lines = text.splitlines()
+    except OSError as err:
+        fail(path, f"cannot read the file ({err.strerror}).")
+    lines = [(no, line) for no, line in enumerate(text.splitlines(), start=1)
+             if line.strip() and not (comments and line.lstrip().startswith("#"))]
     try:
-        for no, cells in enumerate(csv.reader(lines), start=1):
-            cells = [c.strip() for c in cells]
-            if any(cells):
-                out.append((no, cells))
+        table = list(csv.reader([line for _, line in lines], skipinitialspace=True))
     except csv.Error as err:
         fail(path, f"not a valid CSV file ({err}).")
+    if len(table) != len(lines):
+        fail(path, "quoted cells spanning several lines are not supported.")
+    # a row of empty cells (",,") is data (e.g. a frame or bead not seen), not a blank line
+    out = [(no, [c.strip() for c in row]) for (no, _), row in zip(lines, table, strict=True)]
     if not out:
         fail(path, "the file is empty.")
     return path, out

@@ -19,35 +19,15 @@ import numpy as np
 
 from .._outputs import atomic_file
 from ..geometry import RigidBody
+from ._cells import read_rows
 
-__all__ = ["read_body_csv", "read_initial_csv", "read_markers_csv", "rows", "number",
+__all__ = ["read_body_csv", "read_initial_csv", "read_markers_csv", "number",
            "write_body_csv", "write_initial_csv", "write_track_csv"]
 
 
 def _rows(path):
-    path = os.fspath(path)
-    try:
-        with open(path, newline="", encoding="utf-8-sig") as f:
-            lines = [(no, line) for no, line in enumerate(f, start=1)
-                     if line.strip() and not line.lstrip().startswith("#")]
-    except OSError as err:
-        raise ValueError(f"{path}: cannot read the file ({err.strerror}).") from None
-    except UnicodeDecodeError:
-        raise ValueError(f"{path}: not a text (CSV) file.") from None
-    if not lines:
-        raise ValueError(f"{path}: the file is empty.")
-    try:
-        table = list(csv.reader([line for _, line in lines], skipinitialspace=True))
-    except csv.Error as err:
-        raise ValueError(f"{path}: not a valid CSV file ({err}).") from None
-    return path, [no for no, _ in lines], [[c.strip() for c in row] for row in table]
-
-
-def rows(path):
-    """`[(line_no, [cells])]` of a CSV file (blank and `#` lines skipped, cells stripped);
-    a ValueError naming the file when it cannot be read."""
-    path, nos, table = _rows(path)
-    return list(zip(nos, table))
+    path, rows = read_rows(path, comments=True)
+    return path, [no for no, _ in rows], [cells for _, cells in rows]
 
 
 def number(path, no, column, text) -> float:
