@@ -25,6 +25,7 @@ from ._solve import chi2_quantile, padded_length
 from ._solve import initial_pose as initial_pose
 from ._solve import solve_pose as solve_pose
 from ._solve import solve_sequence as solve_sequence
+from ._status import CodedStatus
 from ._status import Status as Status
 from ._status import status_messages as status_messages
 from ._validate import check_inputs, check_positive_scalar

@@ -7,7 +7,30 @@ import enum
 import numpy as np
 
 
-class Status(enum.IntEnum):
+class CodedStatus(enum.IntEnum):
+    """Base of the package's per-frame outcome codes (`Status` here, `images.TrackStatus`):
+    integers stored per frame in arrays, each with a readable `message`. A subclass lists its
+    members and returns its message table from `_message_table`."""
+
+    @classmethod
+    def _message_table(cls) -> dict:
+        raise NotImplementedError(f"{cls.__name__} has no message table")
+
+    @property
+    def message(self) -> str:
+        return type(self)._message_table()[self]
+
+    @classmethod
+    def messages(cls, codes) -> np.ndarray:
+        """Readable message for every entry of an integer code array (same shape, object)."""
+        arr = np.asarray(codes)
+        out = np.empty(arr.shape, dtype=object)
+        for idx, c in np.ndenumerate(arr):
+            out[idx] = cls(int(c)).message
+        return out
+
+
+class Status(CodedStatus):
     """Why a frame's pose can or cannot be trusted. Stored per frame as an integer array.
 
     The codes are ordered by precedence: a frame gets the first that applies.
@@ -23,9 +46,9 @@ class Status(enum.IntEnum):
     INTERPOLATED = 7
     NONLINEAR = 8
 
-    @property
-    def message(self) -> str:
-        return _MESSAGES[self]
+    @classmethod
+    def _message_table(cls) -> dict:
+        return _MESSAGES
 
 
 _MESSAGES = {
@@ -54,8 +77,4 @@ _MESSAGES = {
 
 def status_messages(status) -> np.ndarray:
     """Readable message for every entry of an integer status array (same shape)."""
-    codes = np.asarray(status)
-    out = np.empty(codes.shape, dtype=object)
-    for idx, c in np.ndenumerate(codes):
-        out[idx] = Status(int(c)).message
-    return out
+    return Status.messages(status)

@@ -5,11 +5,11 @@ initial position."""
 from __future__ import annotations
 
 import dataclasses
-import enum
 import math
 
 import numpy as np
 
+from ..estimate import CodedStatus
 from ._detect import DetectionParams
 
 
@@ -19,7 +19,7 @@ class InitialPositionWarning(UserWarning):
     the bead index)."""
 
 
-class TrackStatus(enum.IntEnum):
+class TrackStatus(CodedStatus):
     """Per-frame, per-body outcome of the tracking loop (the core solver's own statuses are
     in `Track.fits[name].status`)."""
 
@@ -31,9 +31,9 @@ class TrackStatus(enum.IntEnum):
     EXCESSIVE_MOTION = 5
     BAD_FRAME = 6
 
-    @property
-    def message(self) -> str:
-        return _MESSAGES[self]
+    @classmethod
+    def _message_table(cls) -> dict:
+        return _MESSAGES
 
     @property
     def tracked(self) -> bool:
@@ -154,7 +154,7 @@ class Track:
         return self.status[name] <= TrackStatus.REDETECTED
 
     def messages(self, name: str) -> list[str]:
-        return [TrackStatus(int(s)).message for s in self.status[name]]
+        return list(TrackStatus.messages(self.status[name]))
 
     def summary(self) -> str:
         lines = [f"{self.num_frames} frame(s)"]
