@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from ..estimate import outlier_flags
 from ..geometry import XrayGeometry
 from ._cage import OFF_PLANE_TOLERANCE, CalibrationCage, plane_frame
 from ._linear import (
@@ -16,8 +17,6 @@ from ._linear import (
 )
 from ._refine import FREE_OPTIONS, parameter_names, refine
 from ._result import Calibration
-
-MAD_TO_SIGMA = 1.4826
 
 
 def _pixels(x, k: int, name: str) -> np.ndarray:
@@ -103,14 +102,6 @@ def initial_geometry(cage: CalibrationCage, fid_px, fid_vis, ctl_px, ctl_vis, sp
     else:
         sid = float(np.sqrt(fu * spacing[0] * fv * spacing[1]))
     return geometry_from_parts(source, frame, sid, (u0, v0), spacing, shape)
-
-
-def _outliers(dist, comps, used, sigma):
-    """Robust threshold `max(5 σ_rob, 3 σ̂, 1e-6)` and the markers beyond it."""
-    c = comps[used].ravel()
-    sigma_rob = MAD_TO_SIGMA * np.median(np.abs(c - np.median(c)))
-    threshold = max(5.0 * sigma_rob, 3.0 * sigma, 1e-6)
-    return np.where(np.isfinite(dist), dist > threshold, False), threshold
 
 
 def calibrate_cage(cage: CalibrationCage, fiducial_px, control_px, *, pixel_spacing_mm=None,
@@ -217,7 +208,7 @@ def calibrate_cage(cage: CalibrationCage, fiducial_px, control_px, *, pixel_spac
         dof = 2 * int(used.sum()) - len(names)
         cost = float(np.sum(comps[used] ** 2))
         sigma = np.sqrt(cost / dof)
-        outliers, threshold = _outliers(dist, comps, used, sigma)
+        outliers, threshold = outlier_flags(dist, comps[used], sigma)
         if k + 1 < rounds and outliers.any():
             used = visible & ~outliers
             start = fit.geometry

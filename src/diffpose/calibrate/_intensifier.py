@@ -27,10 +27,9 @@ import numpy as np
 import optimistix as optx
 from scipy.spatial import cKDTree  # pyright: ignore[reportAttributeAccessIssue]
 
+from ..estimate import outlier_flags
 from ..geometry import IntensifierDistortion
 from ._linear import apply_homography, homography
-
-MAD_TO_SIGMA = 1.4826
 
 
 # --- grid-index assignment ---------------------------------------------------------------------
@@ -322,11 +321,7 @@ def fit_intensifier_distortion(centroids_px, grid_mm=None, *, spacing_mm=None, i
         dof = 2 * int(used.sum()) - num_params
         sigma = float(np.sqrt(np.sum(res**2) / dof))
         dist = np.sqrt(np.sum(resid**2, axis=1))
-        comp = resid[used].ravel()
-        comp = comp[np.isfinite(comp)]
-        sigma_rob = MAD_TO_SIGMA * np.median(np.abs(comp - np.median(comp)))
-        threshold = max(5.0 * sigma_rob, 3.0 * sigma, 1e-6)
-        outliers = np.where(np.isfinite(dist), dist > threshold, False)
+        outliers, threshold = outlier_flags(dist, resid[used], sigma)
         if not reject_outliers or _pass == 1 or not np.any(outliers & used):
             break
         used = used & ~outliers

@@ -32,13 +32,13 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
+from ..estimate import outlier_flags
 from ..geometry import BrownConrady, IntensifierDistortion, Pose, XrayGeometry
 from ..geometry.projection import camera_entries, pinhole_entries
 from ._linear import geometry_from_parts
 from ._multiview_result import MultiViewCalibration
 from ._multiview_start import _plane, _pnp_start, _zhang_start
 
-MAD_TO_SIGMA = 1.4826
 PLANAR_TOLERANCE = 1e-6
 MIN_POINTS_PER_VIEW = 4
 INTRINSIC_NAMES = ("focal_u_px", "focal_v_px", "principal_point_u_px", "principal_point_v_px")
@@ -217,13 +217,6 @@ def _linearise(y, pb: _Problem):
     return res, jac, uv, valid, theta, poses
 
 
-def _outliers(dist, comps, used, sigma):
-    c = comps[used].ravel()
-    sigma_rob = MAD_TO_SIGMA * np.median(np.abs(c - np.median(c)))
-    threshold = max(5.0 * sigma_rob, 3.0 * sigma, 1e-6)
-    return np.where(np.isfinite(dist), dist > threshold, False), threshold
-
-
 def default_solver():
     # Damped normal equations by Cholesky: with the Jacobi scaling they are well conditioned in
     # float64, and on this problem size far faster than the default QR path.
@@ -384,7 +377,7 @@ def refine_calibration(geometry: XrayGeometry | None, targets, observations, *, 
         comps = np.asarray(uv) - px
         comps = np.where(vis[..., None], comps, np.nan)
         distance = np.sqrt(np.sum(comps**2, axis=-1))
-        outliers, threshold = _outliers(distance, comps, used, sigma)
+        outliers, threshold = outlier_flags(distance, comps[used], sigma)
         if not reject_outliers or _pass == 3 or not np.any(outliers & used):
             break
         used = used & ~outliers

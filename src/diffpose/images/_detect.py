@@ -32,6 +32,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from ..estimate import robust_sigma
+
 __all__ = ["DetectionParams", "Detections", "detect_markers", "detect_blobs", "log_kernel"]
 
 from ._detect_params import DetectionParams, Detections
@@ -229,7 +231,7 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
     # (pixels outside the image count as 0, the zero-sum kernel's response to a flat level)
     rflat = np.where(inside, resp, 0.0).reshape(k, -1)
     med = np.median(rflat, axis=1)
-    mad = 1.4826 * np.median(np.abs(rflat - med[:, None]), axis=1)
+    mad = robust_sigma(rflat, axis=1)
     floor = med + params.min_snr * np.maximum(mad, 1e-12)
     mins = np.full(num, np.inf, np.float32)
     np.minimum.at(mins, flat, vals)
@@ -469,7 +471,7 @@ def detect_blobs(image, radius_px: float, *, params: DetectionParams | None = No
     if sample.size == 0:
         return np.zeros((0, 2))
     med = float(np.median(sample))
-    mad = 1.4826 * float(np.median(np.abs(sample - med)))
+    mad = float(robust_sigma(sample))
     if not mad > 0:
         mad = float(np.std(sample)) or 1.0
     size = 2 * int(math.ceil(max(radius, 1.0))) + 1
