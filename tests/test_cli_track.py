@@ -130,7 +130,7 @@ def test_track_lossy_jpeg_dicom_without_tags(tmp_path):
     dp.io.write_dicom(tmp_path / "cine.dcm", f8, transfer_syntax="jpeg-baseline",
                       jpeg_quality=85)
     rad = dp.io.read_radiographs(tmp_path / "cine.dcm")
-    assert rad.frame_time_s is None and rad.pixel_spacing_mm is None
+    assert rad.times_s is None and rad.pixel_spacing_mm is None
     assert rad.geometry_hints.sid_mm is None
     dp.save_calibration(tmp_path / "cal.json", seq.geometry)
     write_body_csv(tmp_path / "femur.csv", seq.femur)

@@ -79,8 +79,12 @@ def test_lossless_round_trip_with_metadata(tmp_path, syntax):
     np.testing.assert_array_equal(np.asarray(r.frames), frames)
     assert r.pixel_spacing_mm == pytest.approx((0.2, 0.3))
     assert r.pixel_spacing_source == "ImagerPixelSpacing"
-    np.testing.assert_allclose(r.frame_time_s, [0.0, 0.04, 0.08, 0.12])
-    assert r.frame_time_source == "FrameTime"
+    np.testing.assert_allclose(r.times_s, [0.0, 0.04, 0.08, 0.12])
+    assert r.times_source == "FrameTime"
+    with pytest.warns(DeprecationWarning, match="renamed times_s"):
+        np.testing.assert_array_equal(r.frame_time_s, r.times_s)
+    with pytest.warns(DeprecationWarning, match="renamed times_source"):
+        assert r.frame_time_source == r.times_source
     h = r.geometry_hints
     assert (h.sid_mm, h.sod_mm) == (1100.0, 780.5)
     assert (h.primary_angle_deg, h.secondary_angle_deg) == (12.5, -7.0)
@@ -118,14 +122,14 @@ def test_uneven_frame_times_use_frame_time_vector(tmp_path):
     path = write_dicom(tmp_path / "t.dcm", _noise((5, 4, 4)), frame_time_s=times)
     assert pydicom.dcmread(path).FrameIncrementPointer == 0x00181065
     r = read_radiographs(path)
-    assert r.frame_time_source == "FrameTimeVector"
-    np.testing.assert_allclose(r.frame_time_s, times - times[0], atol=1e-9)
+    assert r.times_source == "FrameTimeVector"
+    np.testing.assert_allclose(r.times_s, times - times[0], atol=1e-9)
 
 
 def test_missing_tags_are_none(tmp_path):
     r = read_radiographs(write_dicom(tmp_path / "bare.dcm", _noise((2, 5, 6))))
     assert r.pixel_spacing_mm is None and r.pixel_spacing_source is None
-    assert r.frame_time_s is None and r.frame_time_source is None
+    assert r.times_s is None and r.times_source is None
     h = r.geometry_hints
     for field in ("sid_mm", "sod_mm", "primary_angle_deg", "secondary_angle_deg",
                   "imager_pixel_spacing_mm", "pixel_spacing_mm", "magnification_factor",
@@ -146,8 +150,8 @@ def test_pixel_spacing_fallback_and_cine_rate(tmp_path):
     assert r.pixel_spacing_source == "PixelSpacing"
     assert r.geometry_hints.imager_pixel_spacing_mm is None
     assert any("PixelSpacing" in n for n in r.notes)
-    assert r.frame_time_source == "CineRate"
-    np.testing.assert_allclose(r.frame_time_s, [0.0, 0.04, 0.08])
+    assert r.times_source == "CineRate"
+    np.testing.assert_allclose(r.times_s, [0.0, 0.04, 0.08])
 
 
 def test_enhanced_functional_group_tags(tmp_path):
@@ -181,7 +185,7 @@ def test_bad_frame_time_vector_is_ignored_with_a_note(tmp_path):
     tags = {"FrameTimeVector": [0, 40]}
     path = write_dicom(tmp_path / "v.dcm", _noise((3, 4, 4)), extra_tags=tags)
     r = read_radiographs(path)
-    assert r.frame_time_s is None
+    assert r.times_s is None
     assert any("FrameTimeVector" in n for n in r.notes)
 
 
@@ -485,8 +489,8 @@ def test_real_compressed_cine_without_geometry_tags():
     assert r.frames.shape == (30, 240, 320) and r.frames.dtype == np.uint8
     assert r.pixel_spacing_mm is None and r.geometry_hints.sid_mm is None
     assert r.geometry_hints.primary_angle_deg is None and r.geometry_hints.sod_mm is None
-    assert r.frame_time_source == "FrameTime" and r.frame_time_s.shape == (30,)
-    assert np.all(np.diff(r.frame_time_s) > 0)
+    assert r.times_source == "FrameTime" and r.times_s.shape == (30,)
+    assert np.all(np.diff(r.times_s) > 0)
     assert any("YBR_FULL_422" in n for n in r.notes)
     with pytest.raises(ValueError, match="DistanceSourceToDetector"):
         r.nominal_geometry()
@@ -788,7 +792,7 @@ def test_dicom_series_sorted_by_instance_number(tmp_path):
     assert any("skipped 1 DICOM file(s) without Pixel Data: report.dcm" in n for n in r.notes)
     assert any("4 different SeriesInstanceUIDs" in n for n in r.notes)
     assert r.geometry_hints.sid_mm == 1000 and r.pixel_spacing_mm == (0.15, 0.15)
-    assert r.frame_time_s is None
+    assert r.times_s is None
 
 
 def test_dicom_series_without_instance_numbers_sorted_by_time_then_name(tmp_path):
@@ -838,7 +842,7 @@ def test_png_stack_round_trip_natural_order(tmp_path, dtype, top):
     r = read_radiographs(tmp_path / "png")
     assert r.frames.dtype == dtype
     np.testing.assert_array_equal(np.asarray(r.frames), frames)
-    assert r.pixel_spacing_mm is None and r.frame_time_s is None
+    assert r.pixel_spacing_mm is None and r.times_s is None
     assert r.geometry_hints == GeometryHints()
     g = read_radiographs(os.path.join(tmp_path, "png", "img1*.png"))
     np.testing.assert_array_equal(np.asarray(g.frames), frames[[1, 10, 11]])

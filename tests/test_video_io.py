@@ -52,8 +52,8 @@ def test_example_avi_equals_opencv():
         assert np.array_equal(rad.frames[k], ref[k][..., 0])
     for k, f in enumerate(rad.frames):  # sequential
         assert np.array_equal(f, ref[k][..., 0])
-    np.testing.assert_allclose(rad.frame_time_s[1], 1 / 30.0)
-    assert rad.frame_time_source == "container frame rate"
+    np.testing.assert_allclose(rad.times_s[1], 1 / 30.0)
+    assert rad.times_source == "container frame rate"
     assert any("playback rate" in n for n in rad.notes)
 
 
@@ -65,7 +65,7 @@ def test_small_written_avi_grey_and_colour(tmp_path):
     ref = opencv_frames(p)
     assert rad.frames.shape == (7, 48, 64) and rad.frames.dtype == np.uint8
     np.testing.assert_array_equal(np.asarray(rad.frames), np.stack([f[..., 0] for f in ref]))
-    np.testing.assert_allclose(np.diff(rad.frame_time_s), 1 / 125.0)
+    np.testing.assert_allclose(np.diff(rad.times_s), 1 / 125.0)
     col = [rng.integers(0, 255, (48, 64, 3), dtype=np.uint8) for _ in range(4)]
     p = write_avi(tmp_path / "c.avi", col, colour=True)
     ref = opencv_frames(p)
@@ -177,8 +177,8 @@ def test_cine_8_and_16_bit(tmp_path, bits):
     assert rad.frames.dtype == (np.uint8 if bits == 8 else np.uint16)
     np.testing.assert_array_equal(np.asarray(rad.frames), frames)  # rows top-down again
     np.testing.assert_array_equal(rad.frames[-1], frames[-1])
-    np.testing.assert_allclose(rad.frame_time_s, times, atol=1e-9)
-    assert rad.frame_time_source == "CINE time block"
+    np.testing.assert_allclose(rad.times_s, times, atol=1e-9)
+    assert rad.times_source == "CINE time block"
     assert "RealBPP 12" in rad.notes[0]
 
 
@@ -188,13 +188,13 @@ def test_cine_frame_rate_fallback_top_down_and_packed12(tmp_path):
     p = write_cine(tmp_path / "a.cine", frames, bits=16, frame_rate=2000, top_down=True)
     rad = io.read_radiographs(p)
     np.testing.assert_array_equal(np.asarray(rad.frames), frames)
-    np.testing.assert_allclose(rad.frame_time_s, [0, 0.0005, 0.001])
-    assert rad.frame_time_source == "CINE frame rate"
+    np.testing.assert_allclose(rad.times_s, [0, 0.0005, 0.001])
+    assert rad.times_source == "CINE frame rate"
     p = write_cine(tmp_path / "p.cine", frames, bits=16, packed=12, top_down=True)
     np.testing.assert_array_equal(np.asarray(io.read_radiographs(p).frames), frames)
     # old, short setup: FrameRate16 only
     p = write_cine(tmp_path / "o.cine", frames, bits=16, frame_rate=500, setup_length=200)
-    np.testing.assert_allclose(io.read_radiographs(p).frame_time_s, [0, 0.002, 0.004])
+    np.testing.assert_allclose(io.read_radiographs(p).times_s, [0, 0.002, 0.004])
 
 
 def test_unpack_bit_order():

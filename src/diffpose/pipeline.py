@@ -332,8 +332,8 @@ def run_track(frames_path, body_paths, calibration_path, initial_path, out_dir, 
     if params is None:
         params = TrackingParams(detection=DetectionParams(polarity=polarity))
     times = None
-    if fps is None and radiographs.frame_time_s is not None:
-        times = np.asarray(radiographs.frame_time_s, dtype=np.float64)
+    if fps is None and radiographs.times_s is not None:
+        times = np.asarray(radiographs.times_s, dtype=np.float64)
     inputs = inputs_record({"frames": frames_path, "bodies": [os.fspath(p) for p in body_paths],
                             "calibration": calibration_path,
                             "initial": None if initial_path is None else initial_path})

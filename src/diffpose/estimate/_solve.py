@@ -3,7 +3,7 @@
 Per frame (thesis §2.2.2, "3D-to-2D Registration Module", with the ray-distance criterion of
 eqs. 11–12 replaced by its maximum-likelihood counterpart, the reprojection error in pixels):
 
-1. two scaled-orthographic hypotheses from the points alone (`_init.py`), or the given `init`;
+1. two scaled-orthographic hypotheses from the points alone (`_sop.py`), or the given `init`;
 2. a few safeguarded Gauss–Newton steps with an analytic Jacobian on each hypothesis (fixed
    count, so a batch of frames runs as dense vectorised arithmetic);
 3. an optimistix least-squares solve (Levenberg–Marquardt by default) from the better one, to
@@ -31,7 +31,7 @@ from ..geometry.projection import pinhole_entries
 from ..geometry.so3 import left_jacobian_apply
 from ._camera import Camera, gauss_newton, linearise, spd_inverse_lists, usum
 from ._fit import PoseFit
-from ._init import body_axes, is_collinear, mirror_pose, sop_hypotheses, weighted_spread
+from ._sop import body_axes, is_collinear, mirror_pose, sop_hypotheses, weighted_spread
 from ._status import Status
 from ._validate import as_float_array, check_inputs
 
@@ -409,7 +409,7 @@ def initial_pose(body: RigidBody, pixels, geometry: XrayGeometry, mask=None,
                  gn_steps: int = 3) -> Pose:
     """A global starting pose from the 2D points alone (no user input, any orientation).
 
-    Both scaled-orthographic (mirror) hypotheses are built (see `diffpose.estimate._init`)
+    Both scaled-orthographic (mirror) hypotheses are built (see `diffpose.estimate._sop`)
     and refined by `gn_steps` Gauss–Newton steps; the one with the lower reprojection cost is
     returned. `pixels` is `(n, 2)` or `(…, n, 2)` (batched over leading axes), `mask` the
     matching `(…, n)`. Frames with fewer than 4 visible markers give NaN.

@@ -567,8 +567,8 @@ def track(frames, bodies: Sequence[RigidBody] | Mapping[str, RigidBody], geometr
     bodies = _check_bodies(bodies)
     initial = None if initial_px is None else _check_initial(initial_px, bodies)
     if hasattr(frames, "geometry_hints") and hasattr(frames, "frames"):  # io.Radiographs
-        if times_s is None and fps is None and frames.frame_time_s is not None:
-            t = np.asarray(frames.frame_time_s, dtype=np.float64)
+        if times_s is None and fps is None and frames.times_s is not None:
+            t = np.asarray(frames.times_s, dtype=np.float64)
             if t.shape[0] == len(frames.frames) and np.all(np.diff(t) > 0):
                 times_s = t
         frames = frames.frames

@@ -18,11 +18,6 @@ from ._cells import read_rows as read_csv_rows
 from ._cine import read_cine as read_cine
 from ._dicom_write import TRANSFER_SYNTAXES as TRANSFER_SYNTAXES
 from ._dicom_write import write_dicom as write_dicom
-from ._frames import GeometryHints as GeometryHints
-from ._frames import LazyFrames as LazyFrames
-from ._frames import RadiographReadError as RadiographReadError
-from ._frames import Radiographs as Radiographs
-from ._frames import blank_frames as blank_frames
 from ._points import MarkerPoints as MarkerPoints
 from ._points import MarkerPoints3D as MarkerPoints3D
 from ._points import read_dlc_points as read_dlc_points
@@ -30,7 +25,12 @@ from ._points import read_xmalab_points as read_xmalab_points
 from ._points import read_xmalab_points3d as read_xmalab_points3d
 from ._points import write_xmalab_points as write_xmalab_points
 from ._points import write_xmalab_points3d as write_xmalab_points3d
-from ._radiographs import read_radiographs as read_radiographs
+from ._radiographs import GeometryHints as GeometryHints
+from ._radiographs import LazyFrames as LazyFrames
+from ._radiographs import RadiographReadError as RadiographReadError
+from ._radiographs import Radiographs as Radiographs
+from ._radiographs import blank_frames as blank_frames
+from ._read import read_radiographs as read_radiographs
 from ._stack import read_image_stack as read_image_stack
 from ._stack import write_png_stack as write_png_stack
 from ._tables import number as csv_number

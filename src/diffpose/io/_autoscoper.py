@@ -232,7 +232,7 @@ def _volume_spec(name, spec, folder):
 
 
 def _frames_arg(frames, geometry):
-    from ._frames import Radiographs
+    from ._radiographs import Radiographs
 
     if isinstance(frames, Radiographs):
         frames = frames.frames

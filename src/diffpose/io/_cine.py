@@ -22,7 +22,7 @@ applied here (a note says so). 24/48-bit colour becomes BT.601 luma. JPEG-compre
 CFA files are refused.
 
 Frame times come from the time block (relative to the first frame); without it from the
-setup's frame rate; `frame_time_source` says which.
+setup's frame rate; `times_source` says which.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import struct
 
 import numpy as np
 
-from ._frames import GeometryHints, LazyFrames, RadiographReadError, Radiographs
+from ._radiographs import GeometryHints, LazyFrames, RadiographReadError, Radiographs
 
 CINE_MAGIC = b"CI"
 _HEADER = struct.Struct("<2sHHHiIiIIIIQ")
@@ -225,5 +225,5 @@ def read_cine(path: str | os.PathLike[str]) -> Radiographs:
         times = np.arange(count, dtype=np.float64) / fps
         source = "CINE frame rate"
     return Radiographs(frames=frames, pixel_spacing_mm=None, pixel_spacing_source=None,
-                       frame_time_s=times, frame_time_source=source,
+                       times_s=times, times_source=source,
                        geometry_hints=GeometryHints(), paths=(path,), notes=tuple(notes))

@@ -34,7 +34,7 @@ from pydicom.uid import (
 )
 
 from ._dicom_tags import float_tag, frame_times, geometry_hints
-from ._frames import LazyFrames, RadiographReadError, Radiographs
+from ._radiographs import LazyFrames, RadiographReadError, Radiographs
 
 _PIXEL_DATA = 0x7FE00010
 _FLOAT_PIXEL_DATA = (0x7FE00008, 0x7FE00009)
@@ -474,8 +474,8 @@ def _assemble(
         frames=frames,
         pixel_spacing_mm=spacing,
         pixel_spacing_source=source,
-        frame_time_s=times,
-        frame_time_source=time_source,
+        times_s=times,
+        times_source=time_source,
         geometry_hints=hints,
         paths=tuple(lay.path for lay in layouts),
         inverted=plans[0].invert,

@@ -12,7 +12,7 @@ import numpy as np
 from pydicom.dataset import Dataset
 from pydicom.uid import UID
 
-from ._frames import GeometryHints
+from ._radiographs import GeometryHints
 
 
 def _value(ds: Dataset, keyword: str, notes: list[str]) -> Any:

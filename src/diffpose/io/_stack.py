@@ -13,7 +13,7 @@ from typing import Any, cast
 
 import numpy as np
 
-from ._frames import GeometryHints, LazyFrames, RadiographReadError, Radiographs
+from ._radiographs import GeometryHints, LazyFrames, RadiographReadError, Radiographs
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff")
 _LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
@@ -192,8 +192,8 @@ def read_image_stack(paths: list[str], *, invert: bool | None = None) -> Radiogr
         frames=frames,
         pixel_spacing_mm=None,
         pixel_spacing_source=None,
-        frame_time_s=None,
-        frame_time_source=None,
+        times_s=None,
+        times_source=None,
         geometry_hints=GeometryHints(),
         paths=tuple(paths),
         inverted=inverted,

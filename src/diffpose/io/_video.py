@@ -7,8 +7,8 @@ three channels are equal (grey content, the usual case) becomes its first channe
 otherwise the ITU-R BT.601 luma (`cv2.cvtColor(..., COLOR_BGR2GRAY)`).
 
 **Frame times.** A video container stores a *playback* rate, which for high-speed X-ray video is
-usually not the capture rate (the example trial's AVIs play at 30 frames/s). `frame_time_s` is
-`k / fps` from that rate with `frame_time_source = "container frame rate"` and a note saying so;
+usually not the capture rate (the example trial's AVIs play at 30 frames/s). `times_s` is
+`k / fps` from that rate with `times_source = "container frame rate"` and a note saying so;
 pass the capture rate to the tracker or solver yourself when it differs.
 """
 
@@ -21,7 +21,7 @@ from typing import cast
 
 import numpy as np
 
-from ._frames import GeometryHints, LazyFrames, RadiographReadError, Radiographs
+from ._radiographs import GeometryHints, LazyFrames, RadiographReadError, Radiographs
 
 
 def _cv2():
@@ -155,7 +155,7 @@ def read_video(path: str | os.PathLike[str]) -> Radiographs:
         notes.append(f"frame times from the container's playback rate {fps:g} frames/s, which "
                      "may not be the capture rate")
     return Radiographs(frames=frames, pixel_spacing_mm=None, pixel_spacing_source=None,
-                       frame_time_s=times, frame_time_source=source_name,
+                       times_s=times, times_source=source_name,
                        geometry_hints=GeometryHints(), paths=(path,), notes=tuple(notes))
 
 
