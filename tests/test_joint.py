@@ -36,7 +36,7 @@ def knee(sigma_px, seed=0):
 
 
 def perturbed(geometry, theta):
-    """`geometry` moved by the calibration increments `theta (9,)` (see `_refine.py`)."""
+    """`geometry` moved by the calibration increments `theta (9,)` (see `_single_view.py`)."""
     ref = Reference.from_geometry(geometry, jnp.float64)
     return geometry_from_theta(np.asarray(theta, float), ref, False, geometry.shape)
 

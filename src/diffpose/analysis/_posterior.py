@@ -12,7 +12,7 @@ $$\log p(y,\theta \mid m) = -\frac{1}{2\sigma^2}\sum_i w_i\,
   vector about the body origin, radians, then the translation, mm): the coordinates of
   `PoseFit.covariance` and `crlb`, so posterior and Laplace covariances are directly comparable.
 - `θ (p,)` (optional): geometry increments in the parametrisation of
-  `diffpose.calibrate._refine` (source mm, detector rotation about the focal spot rad,
+  `diffpose.calibrate._single_view` (source mm, detector rotation about the focal spot rad,
   principal point px, SID mm) about `geometry`, with the calibration covariance as a Gaussian
   prior (`Calibration` or `GeometryPrior`). `M(θ)` is the rigid motion that takes the given
   camera to the trial one (identity without θ): the pose rides on the camera, as in
@@ -133,7 +133,7 @@ def sample_posterior(body: RigidBody, pixels, geometry: XrayGeometry, *, sigma_p
             unbatched `PoseFit` (e.g. one frame of `solve_smoothed`): Gaussian in the tangent at
             its mean.
         calibration: a `Calibration` or `GeometryPrior`: the geometry parameters of
-            `calibrate/_refine.py` are sampled too, with its covariance as a Gaussian prior.
+            `calibrate/_single_view.py` are sampled too, with its covariance as a Gaussian prior.
         calibration_free: the parameter groups sampled (`"source"`, `"rotation"`,
             `"principal_point"`, `"sid"`; default all four).
         burn, thin: steps dropped at the start and the thinning stride; default

@@ -54,7 +54,7 @@ class Posterior(eqx.Module):
       `reference` (`reference.retract(samples[k])` is the pose), in `PoseFit.covariance` order,
       after burn-in and thinning, all walkers pooled.
     - `calibration_samples (S, p)` / `calibration_names`: the geometry increments (about the
-      given geometry, `_refine.py` names and units) when the calibration was sampled, else
+      given geometry, `_single_view.py` names and units) when the calibration was sampled, else
       `None` / `()`.
     - `log_prob (S,)`: the log-posterior (up to a constant) of every kept sample.
     - `laplace_covariance (6, 6)`: the Gaussian (Laplace) approximation of the pose at the fit,

@@ -2,7 +2,7 @@ r"""Calibration uncertainty carried into poses and joint kinematics, linearised 
 
 Thesis §3.4 and §4.2.2: besides centroid noise, the reconstructed projective geometry is a
 source of pose error, above all along the beam. The geometry is parametrised as in
-`diffpose.calibrate._refine` (increments `θ` of the source mm, the detector rotation about the
+`diffpose.calibrate._single_view` (increments `θ` of the source mm, the detector rotation about the
 focal spot rad, the principal point px and the SID mm about the given geometry) with the
 calibration's covariance `Σ_θ` (`Calibration.covariance` or a `GeometryPrior`).
 
@@ -285,7 +285,7 @@ def propagate_relative(reference_body: RigidBody, reference_pose: Pose, moving_b
 def draw_geometries(geometry: XrayGeometry, calibration, num_draws: int, *, seed: int = 0,
                     free=None) -> list[XrayGeometry]:
     """`num_draws` geometries with parameters drawn from `N(0, Σ_θ)` about `geometry` (the
-    `_refine.py` parametrisation; the groups in `free`, default all)."""
+    `_single_view.py` parametrisation; the groups in `free`, default all)."""
     if (isinstance(num_draws, bool) or not isinstance(num_draws, numbers.Integral)
             or num_draws < 2):
         raise ValueError(f"num_draws must be an integer >= 2; got {num_draws!r}.")

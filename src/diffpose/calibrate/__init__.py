@@ -43,5 +43,5 @@ from ._mayacam import write_mayacam as write_mayacam
 from ._mayacam1 import read_mayacam1_parts as read_mayacam1_parts
 from ._multiview import refine_calibration as refine_calibration
 from ._multiview_result import MultiViewCalibration as MultiViewCalibration
-from ._refine import BASE_NAMES, Reference, geometry_from_theta, project_theta
 from ._result import Calibration as Calibration
+from ._single_view import BASE_NAMES, Reference, geometry_from_theta, project_theta

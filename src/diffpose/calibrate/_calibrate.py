@@ -15,8 +15,8 @@ from ._linear import (
     geometry_from_parts,
     homography,
 )
-from ._refine import FREE_OPTIONS, parameter_names, refine
 from ._result import Calibration
+from ._single_view import FREE_OPTIONS, parameter_names, refine
 
 
 def _pixels(x, k: int, name: str) -> np.ndarray:

@@ -8,7 +8,7 @@ least-squares problem, with the cage calibration as a Gaussian prior:
 $$\min_{y,\theta}\;\sum_t\sum_i \frac{\|\pi_\theta(P_t\,b_i) - m_{ti}\|^2}{\sigma^2}
   \;+\;\|L^{-1}\,\phi(\theta)\|^2, \qquad P_t = M(\theta)\circ B_t.\mathrm{retract}(y_t)$$
 
-- `θ`: the freed geometry parameters of `_refine.py` as increments about the given geometry
+- `θ`: the freed geometry parameters of `_single_view.py` as increments about the given geometry
   (source, detector rotation about the focal spot, principal point, SID; pixel spacing held);
 - `B_t`: the per-frame solution (`solve_sequence`), `y_t` its increment; `M(θ)` is the rigid
   motion that takes the given camera (source and detector axes) to the trial one, so the
@@ -66,10 +66,10 @@ from ..geometry import so3 as _so3
 from ..geometry.projection import project_points
 from ._arrow import ArrowLinearSolver
 from ._joint_result import JointFit
-from ._refine import BASE_NAMES, Reference, geometry_from_theta, unpack
+from ._single_view import BASE_NAMES, Reference, geometry_from_theta, unpack
 
 GROUPS = {"source": (0, 1, 2), "rotation": (3, 4, 5), "principal_point": (6, 7), "sid": (8,)}
-"""Parameter groups that `free=` accepts, and their indices in `_refine.BASE_NAMES`."""
+"""Parameter groups that `free=` accepts, and their indices in `_single_view.BASE_NAMES`."""
 GAUGE_GROUPS = ("source", "rotation")
 """Groups that a single body in one view cannot separate from a rigid motion of all poses."""
 HALF_DEGREE = float(np.radians(0.5))
@@ -223,7 +223,7 @@ def default_solver(dtype=jnp.float64) -> optx.GaussNewton:
 # --- prior and result --------------------------------------------------------------------------
 class GeometryPrior(eqx.Module):
     """A Gaussian prior on the geometry: mean `geometry`, `covariance (p, p)` over
-    `parameter_names` (those of `_refine.py`: increments about `geometry`; rotation radians).
+    `parameter_names` (those of `_single_view.py`: increments about `geometry`; rotation radians).
 
     A [`Calibration`][diffpose.calibrate.Calibration] is one (its `geometry`, `covariance` and
     `parameter_names`); `GeometryPrior.from_sd` builds an independent one from standard

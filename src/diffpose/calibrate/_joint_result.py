@@ -23,7 +23,7 @@ class JointFit(eqx.Module):
       a frame that was left out, with NaN pose) and `covariance (T, 6, 6)`: each frame's
       marginal covariance under the joint posterior (so it includes the geometry's
       uncertainty), in `PoseFit`'s `(rotvec, translation_mm)` tangent at the estimate.
-    - `parameter_names (p,)`: the freed parameters (`_refine.py` names and units).
+    - `parameter_names (p,)`: the freed parameters (`_single_view.py` names and units).
     - `covariance (p, p)`: their posterior covariance, tangent at the refined geometry.
     - `prior_covariance (p, p)`: the prior's, restricted to them (`None` without a prior).
     - `change (p,)`: refined minus initial parameters (chart of `initial_geometry`).

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import XrayGeometry
-from ._refine import ASPECT_NAME as ASPECT
+from ._single_view import ASPECT_NAME as ASPECT
 
 
 class Calibration(eqx.Module):

@@ -1,5 +1,9 @@
 """Nonlinear refinement of a single-view geometry on the reprojection of known 3D targets.
 
+Used by `calibrate_cage` (one radiograph of the cage) and, for its parameter vector, by the
+joint refinement (`_joint.py`); the multi-view refinement with distortion,
+`refine_calibration`, is `_multiview.py`.
+
 Parameters (thesis §1.3.3: perspective centre, principal point, principal distance, plus the
 detector's orientation), as increments about a reference geometry:
 
