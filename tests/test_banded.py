@@ -13,7 +13,7 @@ import optimistix as optx
 import pytest
 
 import diffpose as dp
-from diffpose.estimate import Camera, _banded, _smooth
+from diffpose.estimate import Camera, _banded, _smooth_residuals
 
 F64 = jnp.float64
 
@@ -168,7 +168,7 @@ def _smooth_problem(body, geometry, num=13, seed=0):
 def test_real_smoothed_linearisation(body, tilted_geometry):
     args, num = _smooth_problem(body, tilted_geometry)
     y = jnp.asarray(np.random.default_rng(1).normal(0, 1e-3, (num, 6)))
-    fn = lambda v: _smooth._residuals(v, args)  # noqa: E731
+    fn = lambda v: _smooth_residuals._residuals(v, args)  # noqa: E731
 
     @jax.jit
     def banded_and_dense(v):

@@ -149,7 +149,7 @@ def test_newton_huber_has_the_pseudo_huber_derivatives():
     # gradient (g g' = ½ρ'), the Gauss-Newton matrix (g'² = ½ρ''), the Hessian of ½g² (the
     # implicit adjoint's) and the derivative of the gradient with respect to c of the
     # pseudo-Huber cost ½ρ(r) = c² (√(1 + (r/c)²) - 1)
-    from diffpose.estimate._smooth import _newton_huber
+    from diffpose.estimate._smooth_residuals import _newton_huber
 
     half_rho = lambda r, c: c**2 * (jnp.sqrt(1 + (r / c) ** 2) - 1)  # noqa: E731
     half_g2 = lambda r, c: 0.5 * _newton_huber(r, c) ** 2  # noqa: E731

@@ -40,233 +40,27 @@ from ._smooth_covariance import (
     _noise_probes,
     _scatter_ratio,
 )
+from ._smooth_inputs import (
+    _canonical_inputs,
+    _check_mask,
+    _check_smoothing,
+    _check_times,
+    _interpolate_base,
+    _move_origin,
+    _origin_jacobian,
+    _unwrapped_coordinates,
+)
+from ._smooth_residuals import _prior_residuals, _residuals
 from ._solve import chi2_quantile, padded_length, solve_sequence
 from ._status import Status
 from ._strength import select_strength
 from ._validate import as_float_array
-
-
-def _world_rotvec_increments(q_from, q_to):
-    """`log(R_to R_fromᵀ)` for quaternion arrays `(…,4)`."""
-    return _so3.rotvec_from_quat(_so3.quat_multiply(q_to, _so3.quat_conjugate(q_from)))
-
-
-@jax.custom_jvp
-def _newton_huber(r, c):
-    """Residuals whose least squares is the pseudo-Huber loss
-    `ρ_c(r) = 2c² (√(1 + (r/c)²) - 1)` (quadratic below `c`, linear above; smooth, so that
-    Gauss–Newton converges instead of oscillating at the kink of the plain Huber loss), with
-    the curvature of Newton's method.
-
-    Gauss–Newton on `√ρ` (the obvious residual) over-estimates the curvature where the loss is
-    linear and converges linearly (a robust pass needed 8 steps at 10,000 frames). Here the
-    value is `g = ½ρ'/√(½ρ'')` and the derivative JAX sees is `√(½ρ'')` (Triggs et al.,
-    Bundle adjustment — a modern synthesis, 2000, §4.3, for a scalar residual): the gradient
-    `Σ g g' ∇r = Σ ½ρ' ∇r` and the Gauss–Newton matrix `Σ ½ρ'' ∇r ∇rᵀ` are those of the
-    pseudo-Huber cost, so the minimiser is the same and the steps are Newton's (4 at 10,000
-    frames). The scale `√(½ρ'')` is held constant inside the derivative, so that second
-    derivatives (the implicit adjoint's Hessian) are also the pseudo-Huber cost's. `c = inf`
-    is the identity (a Gaussian prior)."""
-    return r * (1.0 + (r / c) ** 2) ** 0.25
-
-
-@_newton_huber.defjvp
-def _newton_huber_jvp(primals, tangents):
-    r, c = primals
-    dr, dc = tangents
-    x2 = (r / c) ** 2
-    scale = jax.lax.stop_gradient((1.0 + x2) ** -0.75)  # √(½ρ''(r))
-    # d/dc chosen so that d(g g')/dc = ∂(½ρ')/∂c = r x² (1 + x²)^(-3/2) / c
-    by_c = jax.lax.stop_gradient(r * x2 * (1.0 + x2) ** -0.75 / c)
-    return _newton_huber(r, c), scale * dr + by_c * dc
-
-
-def _huber_scale(r, c):
-    """The prior's normalised accelerations `r` under the pseudo-Huber loss of threshold `c`
-    (`None`: Gaussian): see `_newton_huber`."""
-    if c is None:
-        return r
-    return _newton_huber(r, jnp.broadcast_to(c, r.shape))
-
-
-def _prior_residuals(poses: Pose, times, frame, sqrt_q, prior_huber=None):
-    h = jnp.diff(times)
-    hbar = 0.5 * (h[:-1] + h[1:])
-    omega = _world_rotvec_increments(poses.quaternion_wxyz[:-1], poses.quaternion_wxyz[1:]) \
-        / h[:, None]
-    vel = jnp.diff(poses.translation_mm, axis=0) / h[:, None]
-    acc = jnp.concatenate([jnp.diff(omega, axis=0), jnp.diff(vel, axis=0)], axis=-1)
-    acc_det = jnp.concatenate([acc[:, :3] @ frame.T, acc[:, 3:] @ frame.T], axis=-1)
-    return _huber_scale(acc_det / (jnp.sqrt(hbar)[:, None] * sqrt_q), prior_huber)
-
-
-def _frame_residuals(poses: Pose, markers, pixels, weights, cam, inv_sigma, huber):
-    def one(p, px, w):
-        r = linearise(p, markers, px, w, cam).residuals() * inv_sigma
-        if huber is not None:
-            s2 = jnp.sum(r**2, axis=-1, keepdims=True)
-            big = s2 > huber**2
-            s = jnp.sqrt(jnp.where(big, s2, 1.0))
-            # √ρ scaling of the Huber loss: ρ(s) = 2c s - c² beyond c
-            r = jnp.where(big, r * jnp.sqrt(jnp.maximum(2 * huber / s - huber**2 / s2, 0.0)),
-                          r)
-        return r.reshape(-1)
-
-    return jax.vmap(one)(poses, pixels, weights)
-
-
-def _residuals(y, args):
-    (base, markers, pixels, weights, cam, inv_sigma, times, frame, sqrt_q, huber, prior_huber,
-     real) = args
-    poses = base.retract(y)
-    frames = _frame_residuals(poses, markers, pixels, weights, cam, inv_sigma, huber)
-    # Frames that only pad the sequence to its compile bucket are pinned to their base pose
-    # (a unit residual on y) and left out of the prior. Left to follow the prior's
-    # extrapolation, a tail of a few hundred marker-less frames under a stiff prior made the
-    # last super-block of the banded Cholesky lose every digit (a 10,000-frame knee: all
-    # frames NOT_CONVERGED, "singular").
-    pad = (1.0 - real.astype(y.dtype))[:, None]
-    prior = _prior_residuals(poses, times, frame, sqrt_q, prior_huber)
-    return {
-        "frames": jnp.concatenate([frames, pad * y], axis=-1),
-        "prior": prior * real[2:, None].astype(y.dtype),
-    }
-
-
-def _interpolate_base(pose: Pose, usable: np.ndarray, times: np.ndarray) -> Pose:
-    """Fill frames without a per-frame solution by interpolation between the nearest solved
-    frames (linear in translation, geodesic in rotation), constant beyond the ends."""
-    idx = np.flatnonzero(usable)
-    t_idx = times[idx]
-    pos = np.searchsorted(t_idx, times)
-    prev = idx[np.clip(pos - 1, 0, idx.size - 1)]
-    nxt = idx[np.clip(pos, 0, idx.size - 1)]
-    prev = np.where(usable, np.arange(times.size), prev)
-    nxt = np.where(usable, np.arange(times.size), nxt)
-    span = times[nxt] - times[prev]
-    frac = np.where(span > 0, (times - times[prev]) / np.where(span > 0, span, 1.0), 0.0)
-    return _interpolate_between(pose, prev, nxt, np.clip(frac, 0.0, 1.0))
-
-
-@jax.jit
-def _interpolate_between(pose: Pose, prev, nxt, frac) -> Pose:
-    qa, qb = pose.quaternion_wxyz[prev], pose.quaternion_wxyz[nxt]
-    inc = _world_rotvec_increments(qa, qb) * frac[:, None]
-    quat = _so3.quat_multiply(_so3.quat_from_rotvec(inc), qa)
-    trans = pose.translation_mm[prev] * (1 - frac[:, None]) + pose.translation_mm[nxt] * \
-        frac[:, None]
-    return Pose(quat, trans)
-
-
-@jax.jit
-def _unwrapped_coordinates(pose: Pose, frame):
-    """Per-DOF series `(6, T)` on the detector axes: rotation as the integrated world-frame
-    increments (so that it has no ±π jumps), translation as is."""
-    inc = _world_rotvec_increments(pose.quaternion_wxyz[:-1], pose.quaternion_wxyz[1:])
-    rot = jnp.concatenate([jnp.zeros((1, 3), inc.dtype), jnp.cumsum(inc, axis=0)])
-    return jnp.concatenate([rot @ frame.T, pose.translation_mm @ frame.T], axis=-1).T
-
-
-def _check_times(times_s, num):
-    if times_s is None:
-        return np.arange(num, dtype=float)
-    if isinstance(times_s, (str, bytes)) or not np.issubdtype(np.asarray(times_s).dtype,
-                                                            np.number):
-        raise TypeError(f"times_s must be an array of numbers (seconds); got {times_s!r:.60}.")
-    t = np.array(times_s, dtype=float)
-    if t.shape != (num,):
-        raise ValueError(f"times_s must have shape ({num},), one time per frame; got {t.shape}.")
-    if not np.all(np.isfinite(t)):
-        k = int(np.flatnonzero(~np.isfinite(t))[0])
-        raise ValueError(f"times_s contains NaN or inf (times_s[{k}] = {t[k]}).")
-    if np.any(np.diff(t) <= 0):
-        k = int(np.flatnonzero(np.diff(t) <= 0)[0])
-        what = "duplicated" if t[k + 1] == t[k] else "decreasing"
-        raise ValueError(f"times_s must be strictly increasing; times_s[{k + 1}] = {t[k + 1]} "
-                         f"follows times_s[{k}] = {t[k]} ({what}).")
-    return t
-
-
-def _check_smoothing(smoothing):
-    if smoothing is None:
-        return None
-    try:
-        arr = np.asarray(smoothing, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"smoothing must be None, a number or 6 numbers; got "
-                         f"{smoothing!r:.60}.") from None
-    if arr.ndim > 1 or arr.size not in (1, 6):
-        raise ValueError(f"smoothing must be None, a number or 6 numbers (rot_u, rot_v, "
-                         f"rot_out, t_u, t_v, t_out); got shape {arr.shape}.")
-    q = np.broadcast_to(arr.reshape(-1), (6,)).copy()
-    if not np.all(np.isfinite(q)) or np.any(q <= 0):
-        raise ValueError(f"smoothing (acceleration noise densities) must be positive and "
-                         f"finite; got {smoothing!r}.")
-    return q
-
-
-def _check_mask(mask, shape):
-    """`mask` as a fresh writable NumPy bool array `(T, n)` (NumPy, JAX or read-only input)."""
-    if mask is None:
-        return np.ones(shape, bool)
-    m = np.array(mask)  # a copy: never write into the caller's (possibly read-only) array
-    if m.shape != shape:
-        raise ValueError(f"mask must have shape {shape} (frames, markers); got {m.shape}.")
-    if not (m.dtype == np.bool_ or np.issubdtype(m.dtype, np.integer)):
-        raise TypeError(f"mask must be boolean (True = visible); got dtype {m.dtype}.")
-    return m.astype(bool)
-
-
-def _skew(a):
-    """`[a]×` for `a (…,3)`: `[a]× b = a × b`."""
-    z = jnp.zeros_like(a[..., 0])
-    return jnp.stack([jnp.stack([z, -a[..., 2], a[..., 1]], -1),
-                      jnp.stack([a[..., 2], z, -a[..., 0]], -1),
-                      jnp.stack([-a[..., 1], a[..., 0], z], -1)], -2)
-
-
-@jax.jit
-def _origin_jacobian(pose: Pose, offset_body):
-    """`J (…,6,6)` with `(δω, δt) = J (δω, δt')`: the `PoseFit` tangent of a pose from the
-    tangent of the same body with its origin moved to `offset_body` (`t' = t + R c`)."""
-    a = _rotate(pose, offset_body)  # R c, world frame
-    eye = jnp.broadcast_to(jnp.eye(3, dtype=a.dtype), a.shape[:-1] + (3, 3))
-    zero = jnp.zeros_like(eye)
-    return jnp.concatenate([jnp.concatenate([eye, zero], -1),
-                            jnp.concatenate([_skew(a), eye], -1)], -2)
-
-
-@jax.jit
-def _move_origin(pose: Pose, offset_body) -> Pose:
-    """The same physical pose for the body frame whose origin is at `offset_body` (old body
-    coordinates), axes unchanged: `t' = t + R c`."""
-    return Pose(pose.quaternion_wxyz, pose.translation_mm + _rotate(pose, offset_body))
-
-
-def _rotate(pose: Pose, vec):
-    """`R v (…,3)` for one body-frame vector `v (3,)`."""
-    return jnp.einsum("...ij,j->...i", pose.rotation_matrix(), vec)
 
 # relaxation of a prior the data contradict: at most this many rounds, q × this factor each
 _MAX_RELAX = 6
 _RELAX_FACTOR = 10.0
 # no relaxation of a DOF whose mean(S) / mean(P) is already below this
 _MIN_PRIOR_GAIN = 2.0
-
-
-@jax.jit
-def _canonical_inputs(pose: Pose, covariance, centroid, frame):
-    """The per-frame poses with the body origin moved to the beads' centroid, and their
-    covariances in that body frame's tangent on the detector axes."""
-    dtype = centroid.dtype
-    moved = _move_origin(Pose(pose.quaternion_wxyz.astype(dtype),
-                              pose.translation_mm.astype(dtype)), centroid)
-    jinv = _origin_jacobian(moved, -centroid)  # canonical tangent from the user's
-    cov_c = jnp.einsum("tij,tjk,tlk->til", jinv, covariance.astype(dtype), jinv)
-    big = _detector_block(frame)
-    return moved, jnp.einsum("ij,tjk,lk->til", big, cov_c, big)
-
-
 
 
 def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None, times_s=None,

@@ -1,0 +1,142 @@
+"""`solve_smoothed`'s inputs: argument checks (times, strengths, mask), base poses across
+frames without a per-frame solution, and the move of the body origin to the beads' centroid
+(where the prior acts) with the covariance map that goes with it."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..geometry import Pose
+from ..geometry import so3 as _so3
+from ._smooth_covariance import _detector_block
+from ._smooth_residuals import _world_rotvec_increments
+
+
+def _interpolate_base(pose: Pose, usable: np.ndarray, times: np.ndarray) -> Pose:
+    """Fill frames without a per-frame solution by interpolation between the nearest solved
+    frames (linear in translation, geodesic in rotation), constant beyond the ends."""
+    idx = np.flatnonzero(usable)
+    t_idx = times[idx]
+    pos = np.searchsorted(t_idx, times)
+    prev = idx[np.clip(pos - 1, 0, idx.size - 1)]
+    nxt = idx[np.clip(pos, 0, idx.size - 1)]
+    prev = np.where(usable, np.arange(times.size), prev)
+    nxt = np.where(usable, np.arange(times.size), nxt)
+    span = times[nxt] - times[prev]
+    frac = np.where(span > 0, (times - times[prev]) / np.where(span > 0, span, 1.0), 0.0)
+    return _interpolate_between(pose, prev, nxt, np.clip(frac, 0.0, 1.0))
+
+
+@jax.jit
+def _interpolate_between(pose: Pose, prev, nxt, frac) -> Pose:
+    qa, qb = pose.quaternion_wxyz[prev], pose.quaternion_wxyz[nxt]
+    inc = _world_rotvec_increments(qa, qb) * frac[:, None]
+    quat = _so3.quat_multiply(_so3.quat_from_rotvec(inc), qa)
+    trans = pose.translation_mm[prev] * (1 - frac[:, None]) + pose.translation_mm[nxt] * \
+        frac[:, None]
+    return Pose(quat, trans)
+
+
+@jax.jit
+def _unwrapped_coordinates(pose: Pose, frame):
+    """Per-DOF series `(6, T)` on the detector axes: rotation as the integrated world-frame
+    increments (so that it has no ±π jumps), translation as is."""
+    inc = _world_rotvec_increments(pose.quaternion_wxyz[:-1], pose.quaternion_wxyz[1:])
+    rot = jnp.concatenate([jnp.zeros((1, 3), inc.dtype), jnp.cumsum(inc, axis=0)])
+    return jnp.concatenate([rot @ frame.T, pose.translation_mm @ frame.T], axis=-1).T
+
+
+def _check_times(times_s, num):
+    if times_s is None:
+        return np.arange(num, dtype=float)
+    if isinstance(times_s, (str, bytes)) or not np.issubdtype(np.asarray(times_s).dtype,
+                                                            np.number):
+        raise TypeError(f"times_s must be an array of numbers (seconds); got {times_s!r:.60}.")
+    t = np.array(times_s, dtype=float)
+    if t.shape != (num,):
+        raise ValueError(f"times_s must have shape ({num},), one time per frame; got {t.shape}.")
+    if not np.all(np.isfinite(t)):
+        k = int(np.flatnonzero(~np.isfinite(t))[0])
+        raise ValueError(f"times_s contains NaN or inf (times_s[{k}] = {t[k]}).")
+    if np.any(np.diff(t) <= 0):
+        k = int(np.flatnonzero(np.diff(t) <= 0)[0])
+        what = "duplicated" if t[k + 1] == t[k] else "decreasing"
+        raise ValueError(f"times_s must be strictly increasing; times_s[{k + 1}] = {t[k + 1]} "
+                         f"follows times_s[{k}] = {t[k]} ({what}).")
+    return t
+
+
+def _check_smoothing(smoothing):
+    if smoothing is None:
+        return None
+    try:
+        arr = np.asarray(smoothing, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"smoothing must be None, a number or 6 numbers; got "
+                         f"{smoothing!r:.60}.") from None
+    if arr.ndim > 1 or arr.size not in (1, 6):
+        raise ValueError(f"smoothing must be None, a number or 6 numbers (rot_u, rot_v, "
+                         f"rot_out, t_u, t_v, t_out); got shape {arr.shape}.")
+    q = np.broadcast_to(arr.reshape(-1), (6,)).copy()
+    if not np.all(np.isfinite(q)) or np.any(q <= 0):
+        raise ValueError(f"smoothing (acceleration noise densities) must be positive and "
+                         f"finite; got {smoothing!r}.")
+    return q
+
+
+def _check_mask(mask, shape):
+    """`mask` as a fresh writable NumPy bool array `(T, n)` (NumPy, JAX or read-only input)."""
+    if mask is None:
+        return np.ones(shape, bool)
+    m = np.array(mask)  # a copy: never write into the caller's (possibly read-only) array
+    if m.shape != shape:
+        raise ValueError(f"mask must have shape {shape} (frames, markers); got {m.shape}.")
+    if not (m.dtype == np.bool_ or np.issubdtype(m.dtype, np.integer)):
+        raise TypeError(f"mask must be boolean (True = visible); got dtype {m.dtype}.")
+    return m.astype(bool)
+
+
+def _skew(a):
+    """`[a]×` for `a (…,3)`: `[a]× b = a × b`."""
+    z = jnp.zeros_like(a[..., 0])
+    return jnp.stack([jnp.stack([z, -a[..., 2], a[..., 1]], -1),
+                      jnp.stack([a[..., 2], z, -a[..., 0]], -1),
+                      jnp.stack([-a[..., 1], a[..., 0], z], -1)], -2)
+
+
+@jax.jit
+def _origin_jacobian(pose: Pose, offset_body):
+    """`J (…,6,6)` with `(δω, δt) = J (δω, δt')`: the `PoseFit` tangent of a pose from the
+    tangent of the same body with its origin moved to `offset_body` (`t' = t + R c`)."""
+    a = _rotate(pose, offset_body)  # R c, world frame
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=a.dtype), a.shape[:-1] + (3, 3))
+    zero = jnp.zeros_like(eye)
+    return jnp.concatenate([jnp.concatenate([eye, zero], -1),
+                            jnp.concatenate([_skew(a), eye], -1)], -2)
+
+
+@jax.jit
+def _move_origin(pose: Pose, offset_body) -> Pose:
+    """The same physical pose for the body frame whose origin is at `offset_body` (old body
+    coordinates), axes unchanged: `t' = t + R c`."""
+    return Pose(pose.quaternion_wxyz, pose.translation_mm + _rotate(pose, offset_body))
+
+
+def _rotate(pose: Pose, vec):
+    """`R v (…,3)` for one body-frame vector `v (3,)`."""
+    return jnp.einsum("...ij,j->...i", pose.rotation_matrix(), vec)
+
+
+@jax.jit
+def _canonical_inputs(pose: Pose, covariance, centroid, frame):
+    """The per-frame poses with the body origin moved to the beads' centroid, and their
+    covariances in that body frame's tangent on the detector axes."""
+    dtype = centroid.dtype
+    moved = _move_origin(Pose(pose.quaternion_wxyz.astype(dtype),
+                              pose.translation_mm.astype(dtype)), centroid)
+    jinv = _origin_jacobian(moved, -centroid)  # canonical tangent from the user's
+    cov_c = jnp.einsum("tij,tjk,tlk->til", jinv, covariance.astype(dtype), jinv)
+    big = _detector_block(frame)
+    return moved, jnp.einsum("ij,tjk,lk->til", big, cov_c, big)
