@@ -17,14 +17,14 @@ from ._budget import error_budget as error_budget
 from ._budget import monte_carlo_sd as monte_carlo_sd
 from ._budget import out_of_plane_sd as out_of_plane_sd
 from ._budget import rotate_view as rotate_view
-from ._compare import Comparison as Comparison
 from ._compare import compare_poses as compare_poses
-from ._compare import pose_dofs as pose_dofs
+from ._comparison import Comparison as Comparison
 from ._design import Design as Design
 from ._design import DesignCheck as DesignCheck
 from ._design import DesignHistory as DesignHistory
 from ._design import design_markers as design_markers
 from ._design import verify_design as verify_design
+from ._dofs import pose_dofs as pose_dofs
 from ._kinematics import cardan_angles as cardan_angles
 from ._kinematics import relative_pose as relative_pose
 from ._kinematics import rotation_from_cardan as rotation_from_cardan
