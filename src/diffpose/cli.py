@@ -454,7 +454,7 @@ def _run_track(args) -> int:
 
 def _run_solve(args) -> int:
     from ._outputs import check_out_dir
-    from ._solve_points import parse_body_spec
+    from ._points_bodies import parse_body_spec
     from .pipeline import resolve_pair, solve_points
 
     check_out_dir(args.out, label="--out")
