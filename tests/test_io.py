@@ -28,10 +28,12 @@ from diffpose.io import (
     RadiographReadError,
     _dicom_write,
     blank_frames,
+    read_image_stack,
     read_radiographs,
     write_dicom,
+    write_png_stack,
 )
-from diffpose.io._stack import natural_key, read_image_stack, write_png_stack
+from diffpose.io._stack import natural_key
 
 LOSSLESS = ["explicit", "implicit", "rle", "jpeg-ls-lossless", "jpeg2000-lossless"]
 

@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 
 import diffpose as dp
-from diffpose.analysis._propagation import (
-    JOINT_DOF_NAMES,
+from diffpose.analysis import (
     CalibrationBudget,
     budget_from_monte_carlo,
     draw_geometries,
@@ -14,6 +13,7 @@ from diffpose.analysis._propagation import (
     propagate_calibration,
     propagate_relative,
 )
+from diffpose.analysis._propagation import JOINT_DOF_NAMES
 
 SIGMA = 0.1
 K = 300  # draws: SE of an SD ≈ 1/sqrt(2K) = 4%
