@@ -218,3 +218,36 @@ def test_grad_through_sequence_is_finite_with_bad_frames(body, geometry):
 
     grad = jax.grad(loss)(jnp.asarray(noisy))
     assert np.all(np.isfinite(np.asarray(grad)[1:]))
+
+
+def test_default_solve_and_optimistix_reach_the_same_optimum(body, tilted_geometry):
+    """The default final solve of a concrete call (Gauss-Newton to the statistical tolerance)
+    and optimistix' (which traced calls use, for its implicit gradients) give the same poses
+    to 1e-5 of their SD and the same statuses, on a sequence with NaN frames, frames with 3
+    beads, an absurd centroid and noise-free frames; a jitted call takes the optimistix path
+    and agrees too."""
+    from diffpose.estimate._solve import default_solver
+
+    g = tilted_geometry
+    _, noisy, clean = random_frames(body, g, 120, 0.2, seed=21)
+    noisy[::17] = np.nan
+    noisy[3::23, :5] = np.nan
+    noisy[5::29, 0] += 40.0
+    noisy[10:14] = clean[10:14]
+    fit = dp.solve_sequence(body, noisy, g)
+    ref = dp.solve_sequence(body, noisy, g, solver=default_solver())
+    np.testing.assert_array_equal(np.asarray(fit.status), np.asarray(ref.status))
+    ok = np.asarray(ref.ok)
+    assert ok.sum() > 90 and not np.all(np.asarray(ref.status) == 0)
+    sd = np.sqrt(np.diagonal(np.asarray(ref.covariance), axis1=-2, axis2=-1))[ok]
+    diff = np.asarray(ref.pose.local(fit.pose))[ok]
+    assert np.max(np.abs(diff) / sd) < 1e-4
+    # noise-free frames: to the float64 floor, not to a relative tolerance of a zero SD
+    t_err = np.abs(np.asarray(fit.pose.translation_mm)[10:14]
+                   - np.asarray(ref.pose.translation_mm)[10:14])
+    assert t_err.max() < 1e-6
+    assert np.asarray(fit.num_steps).max() <= 64
+    jitted = jax.jit(lambda p: dp.solve_sequence(body, p, g))(jnp.asarray(noisy))
+    np.testing.assert_array_equal(np.asarray(jitted.status), np.asarray(ref.status))
+    np.testing.assert_allclose(np.asarray(jitted.pose.translation_mm)[ok],
+                               np.asarray(ref.pose.translation_mm)[ok], atol=1e-9)

@@ -206,6 +206,50 @@ def gauss_newton(pose: Pose, markers, pixels, weights, cam: Camera, steps: int):
     return pose, cst
 
 
+def gauss_newton_converge(pose: Pose, markers, pixels, weights, cam: Camera, max_steps: int,
+                          rel_tol: float, abs_tol: float):
+    """Safeguarded Gauss–Newton iterations (as `gauss_newton`) until the statistical
+    convergence test passes or `max_steps` is reached. Returns `(pose, cost, steps, done)`.
+
+    The test is on the predicted cost decrease of the next step, `-gᵀ δ` (`g = Jᵀr`, `δ` the
+    step, ≈ `gᵀ (JᵀJ)⁻¹ g`, the squared distance to the minimum in the metric of the
+    information): converged when it is at most `rel_tol` times the frame's own noise level
+    `cost / dof` plus `abs_tol` (px²), i.e. the pose is within `√rel_tol` of its SD of the
+    optimum. A `lax.while_loop`: under `vmap` the loop runs while any frame is unconverged,
+    so a batch already at its optima pays one linearisation and one 6 × 6 solve per frame.
+    """
+    lin0 = linearise(pose, markers, pixels, weights, cam)
+    dof = jnp.maximum(2.0 * usum(weights) - 6.0, 1.0)
+
+    def cond(carry):
+        _, _, _, _, k, done = carry
+        return (~done) & (k < max_steps)
+
+    def body(carry):
+        pose, lin, cst, lam, k, _ = carry
+        jtj, g = lin.normal_equations()
+        damped = [[jtj[a][b] + (lam * jnp.maximum(jtj[a][a], 1e-12) + 1e-12 if a == b else 0.0)
+                   for b in range(6)] for a in range(6)]
+        step = jnp.stack(_cholesky_solve(damped, [-gi for gi in g]))
+        finite = jnp.all(jnp.isfinite(step))
+        step = jnp.where(finite, step, 0.0)
+        predicted = -sum(g[a] * step[a] for a in range(6))
+        done = finite & jnp.isfinite(cst) & (predicted <= rel_tol * cst / dof + abs_tol)
+        trial = pose.retract(step)
+        lin_t = linearise(trial, markers, pixels, weights, cam)
+        cost_t = lin_t.cost()
+        better = (cost_t < cst) & ~done
+        pose = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), trial, pose)
+        return (pose, _where_lin(better, lin_t, lin), jnp.where(better, cost_t, cst),
+                jnp.where(better, lam * 0.1, lam * 10.0), k + 1, done)
+
+    c0 = lin0.cost()
+    lam0 = jnp.asarray(1e-6, dtype=c0.dtype)
+    carry = (pose, lin0, c0, lam0, jnp.asarray(0, jnp.int32), jnp.asarray(False))
+    pose, _, cst, _, k, done = jax.lax.while_loop(cond, body, carry)
+    return pose, cst, k, done
+
+
 def information(pose: Pose, markers, weights, cam: Camera):
     """`JᵀJ (6,6)` of the reprojection residuals at `pose` (unit noise), visible markers only."""
     dummy = jnp.zeros(markers.shape[:-1] + (2,), dtype=markers.dtype)

@@ -20,6 +20,7 @@ from typing import Any
 
 import equinox as eqx
 import jax
+import jax.core
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
@@ -29,7 +30,14 @@ from jax.custom_derivatives import SymbolicZero
 from ..geometry import Pose, RigidBody, XrayGeometry
 from ..geometry.projection import pinhole_entries
 from ..geometry.so3 import left_jacobian_apply
-from ._camera import Camera, gauss_newton, linearise, spd_inverse_lists, usum
+from ._camera import (
+    Camera,
+    gauss_newton,
+    gauss_newton_converge,
+    linearise,
+    spd_inverse_lists,
+    usum,
+)
 from ._fit import PoseFit
 from ._sop import body_axes, is_collinear, mirror_pose, sop_hypotheses, weighted_spread
 from ._status import Status
@@ -61,6 +69,12 @@ NONLINEAR_EXCESS = 9.0
 """... while the covariance puts it more than this many σ² further away (its squared
 Mahalanobis distance minus the actual rise) than the cost says: tuned by seed-fixed Monte Carlo
 (docs/core.md)."""
+
+GN_REL_TOL = 1e-10
+"""The default solve stops when the next step's predicted cost decrease is below this times
+the frame's noise level (cost / dof): the pose is within 1e-5 of its SD of the optimum."""
+GN_ABS_TOL_PX2 = 1e-20
+"""... or below this many px² (noise-free data, where the noise level is ~0)."""
 
 
 def _residual_plain(y, args):
@@ -162,15 +176,23 @@ def _solve_frame(markers, axes, pixels, visible, init, cam, solver, max_steps,
                                                          jnp.array([0, 1])))
     others = jax.lax.stop_gradient(hposes[rest])
 
-    y0 = jnp.zeros(6, markers.dtype)
-    sol = optx.least_squares(
-        _optx_residual, solver, y0, args=(start, markers, px, w, cam), max_steps=max_steps,
-        throw=False,
-    )
-    pose = start.retract(sol.value)
+    if solver is None:
+        # the default for concrete inputs: Gauss–Newton to the statistical tolerance (see
+        # `solve_sequence`); no gradient is asked of this path
+        pose, _, num_steps, done = gauss_newton_converge(start, markers, px, w, cam, max_steps,
+                                                         GN_REL_TOL, GN_ABS_TOL_PX2)
+    else:
+        y0 = jnp.zeros(6, markers.dtype)
+        sol = optx.least_squares(
+            _optx_residual, solver, y0, args=(start, markers, px, w, cam),
+            max_steps=max_steps, throw=False,
+        )
+        pose = start.retract(sol.value)
+        done = sol.result == optx.RESULTS.successful
+        num_steps = sol.stats["num_steps"]
     lin = linearise(pose, markers, px, w, cam)
     res, front, cst = lin.residuals(), lin.front, lin.cost()
-    converged = (sol.result == optx.RESULTS.successful) & jnp.isfinite(cst)
+    converged = done & jnp.isfinite(cst)
     behind = jnp.any(~front & (w > 0))
     jtj, _ = lin.normal_equations()
     cov_unit = spd_inverse_lists(jtj)
@@ -187,7 +209,7 @@ def _solve_frame(markers, axes, pixels, visible, init, cam, solver, max_steps,
         pose=pose, alt=others, cost=cst, alt_cost=alt_cost, separation=separation,
         converged=converged & usable, behind=behind, cov_unit=cov_unit, nvis=nvis,
         enough=enough, degenerate=degenerate, usable=usable,
-        steps=sol.stats["num_steps"] + gn_steps, residuals=resid_out,
+        steps=num_steps + gn_steps, residuals=resid_out,
         rms=jnp.sqrt(cst / jnp.maximum(nvis, 1)),
     )
 
@@ -320,10 +342,15 @@ def solve_sequence(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
             hypotheses of `initial_pose` and ambiguity is checked.
         sigma_px: the centroid noise level (pixels) for the covariances and the residual test;
             `None` estimates it from the residuals of all good frames of this call.
-        solver: an optimistix least-squares solver (default `LevenbergMarquardt`, tolerance
-            1e-10 in float64).
-        max_steps: the optimistix step limit per frame.
-        gn_steps: fixed Gauss–Newton steps on each hypothesis before the optimistix solve.
+        solver: `None` (default), or an optimistix least-squares solver for the final solve.
+            With `None` the final solve is safeguarded Gauss–Newton until the next step's
+            predicted cost decrease is below 1e-10 of the frame's noise level (the pose within
+            1e-5 of its SD of the optimum), on the analytic Jacobian; when the call is traced
+            (under `jax.jit`, `jax.grad`, `jax.vmap`) it is optimistix' Gauss–Newton
+            (`default_solver`, tolerance 1e-10), whose implicit adjoint gives the gradients.
+            Both reach the same optimum (tested to 1e-4 of the SD, same statuses).
+        max_steps: the step limit of the final solve per frame (`NOT_CONVERGED` beyond).
+        gn_steps: fixed Gauss–Newton steps on each hypothesis before the final solve.
         max_rms_px: optional extra threshold on `rms_px` for the `HIGH_RESIDUAL` status (the
             thesis' registration-error test); the χ² test at the noise level always applies
             when the noise level is given or estimable (≥ 30 residual degrees of freedom).
@@ -337,14 +364,18 @@ def solve_sequence(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
         status. Raises `ValueError`/`TypeError` for wrong shapes, types or settings.
 
     Differentiable with respect to `pixels`, `body.markers_mm` and the geometry's arrays
-    (implicit differentiation through the optimistix solution).
+    (implicit differentiation through the optimistix solution, which a traced call uses).
     """
     args = check_inputs(body, pixels, geometry, mask=mask, init=init, sigma_px=sigma_px,
                         max_steps=max_steps, gn_steps=gn_steps, max_rms_px=max_rms_px)
     pixels, visible, init = args
     keep = _keep
     markers = body.markers_mm.astype(pixels.dtype)
-    solver = default_solver(pixels.dtype) if solver is None else solver
+    if solver is None and _is_traced(pixels, visible, init, body, geometry, sigma_px,
+                                     max_rms_px, ambiguity_threshold):
+        # under jit, grad or vmap the result may be differentiated: optimistix' solve, whose
+        # implicit adjoint differentiates the optimum
+        solver = default_solver(pixels.dtype)
     cam = Camera.from_geometry(geometry, pixels.dtype)
     # Numbers go in as arrays so that new values do not recompile (only None/not-None does).
     as_arr = lambda x: None if x is None else jnp.asarray(x, pixels.dtype)  # noqa: E731
@@ -368,6 +399,11 @@ def solve_sequence(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
                         as_arr(max_rms_px), as_arr(ambiguity_threshold), solver, int(max_steps),
                         int(gn_steps), keep,
                         jnp.asarray(geometry.shape[::-1], pixels.dtype))
+
+
+def _is_traced(*trees) -> bool:
+    leaves = jax.tree_util.tree_leaves(trees)
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in leaves)
 
 
 def padded_length(num: int) -> int:
