@@ -7,7 +7,8 @@ orientations, translation x, y uniform in ±20 mm and z uniform in 700 ± 10 mm 
 Methods, on the same frames:
 
 - `diffpose.solve_sequence` (one batched call; the first call's wall time includes the
-  compile, the timed calls reuse the compiled function);
+  compile, the timed calls reuse the compiled function); with `--optimistix` also with the
+  optimistix final solve that traced calls use (`solver=default_solver()`);
 - `cv2.solvePnP(flags=SOLVEPNP_SQPNP)` in a Python loop;
 - `cv2.solvePnP(flags=SOLVEPNP_ITERATIVE)` in a Python loop.
 
@@ -52,8 +53,8 @@ from _scene import (  # noqa: E402
 import diffpose as dp  # noqa: E402
 
 
-def run_diffpose(scene, repeats, pass_sigma):
-    kw = dict(sigma_px=scene.sigma if pass_sigma else None)
+def run_diffpose(scene, repeats, pass_sigma, solver=None):
+    kw = dict(sigma_px=scene.sigma if pass_sigma else None, solver=solver)
     px = np.asarray(scene.pixels)
     t0 = time.perf_counter()
     fit = dp.solve_sequence(scene.body, jnp.asarray(px), scene.geometry, **kw)
@@ -109,6 +110,9 @@ def main(argv=None):
                     help="timed repetitions per method (best is reported)")
     ap.add_argument("--estimate-sigma", action="store_true",
                     help="let diffpose estimate sigma instead of passing the true one")
+    ap.add_argument("--optimistix", action="store_true",
+                    help="also time the optimistix final solve (what traced calls use) as a "
+                    "baseline in the same run")
     ap.add_argument("--markdown", action="store_true")
     args = ap.parse_args(argv)
 
@@ -118,6 +122,13 @@ def main(argv=None):
 
     results = {
         "diffpose": run_diffpose(scene, args.repeats, not args.estimate_sigma),
+    }
+    if args.optimistix:
+        from diffpose.estimate._solve import default_solver
+
+        results["diffpose, optimistix solve"] = run_diffpose(
+            scene, args.repeats, not args.estimate_sigma, solver=default_solver())
+    results |= {
         "cv2 SQPNP": run_cv2(scene, cv2.SOLVEPNP_SQPNP, args.repeats),
         "cv2 ITERATIVE": run_cv2(scene, cv2.SOLVEPNP_ITERATIVE, args.repeats),
     }
