@@ -127,11 +127,18 @@ def test_compiles_once_per_shape(body, geometry, monkeypatch):
 
 
 def test_float32_inputs_work(body, geometry):
-    truth, noisy, _ = random_frames(body, geometry, 20, 0.1, seed=11)
+    truth, noisy, exact = random_frames(body, geometry, 20, 0.1, seed=11)
     fit = dp.solve_sequence(body, noisy.astype(np.float32), geometry, sigma_px=0.1)
     assert fit.pose.translation_mm.dtype == jnp.float32
     ref = dp.solve_sequence(body, noisy, geometry, sigma_px=0.1)
     np.testing.assert_allclose(fit.pose.translation_mm, ref.pose.translation_mm, atol=0.05)
+    # the default final solve's float32 tolerance is reachable: every frame converges in a few
+    # steps (a float64 tolerance there ran frames to 20+ steps and flagged a noise-free one)
+    assert np.all(np.asarray(fit.status) == dp.Status.OK)
+    assert np.asarray(fit.num_steps).max() <= 16
+    clean = dp.solve_sequence(body, exact.astype(np.float32), geometry)
+    assert np.all(np.asarray(clean.status) == dp.Status.OK)
+    assert np.asarray(clean.num_steps).max() <= 16
 
 
 def test_bad_input_messages(body, geometry):

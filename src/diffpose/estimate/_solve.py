@@ -75,6 +75,8 @@ GN_REL_TOL = 1e-10
 the frame's noise level (cost / dof): the pose is within 1e-5 of its SD of the optimum."""
 GN_ABS_TOL_PX2 = 1e-20
 """... or below this many px² (noise-free data, where the noise level is ~0)."""
+GN_REL_TOL_F32, GN_ABS_TOL_PX2_F32 = 1e-4, 1e-8
+"""The same in float32 (the pose within 1e-2 of its SD), as `default_solver`'s 1e-4."""
 
 
 def _residual_plain(y, args):
@@ -179,8 +181,11 @@ def _solve_frame(markers, axes, pixels, visible, init, cam, solver, max_steps,
     if solver is None:
         # the default for concrete inputs: Gauss–Newton to the statistical tolerance (see
         # `solve_sequence`); no gradient is asked of this path
+        # float32 resolves the cost to ~1e-7 of itself: its tolerance sits above that
+        rel, tiny = ((GN_REL_TOL, GN_ABS_TOL_PX2) if markers.dtype == jnp.float64
+                     else (GN_REL_TOL_F32, GN_ABS_TOL_PX2_F32))
         pose, _, num_steps, done = gauss_newton_converge(start, markers, px, w, cam, max_steps,
-                                                         GN_REL_TOL, GN_ABS_TOL_PX2)
+                                                         rel, tiny)
     else:
         y0 = jnp.zeros(6, markers.dtype)
         sol = optx.least_squares(
