@@ -6,8 +6,10 @@ eqs. 11–12 replaced by its maximum-likelihood counterpart, the reprojection er
 1. two scaled-orthographic hypotheses from the points alone (`_sop.py`), or the given `init`;
 2. a few safeguarded Gauss–Newton steps with an analytic Jacobian on each hypothesis (fixed
    count, so a batch of frames runs as dense vectorised arithmetic);
-3. an optimistix least-squares solve (Levenberg–Marquardt by default) from the better one, to
-   the solver's tolerances, with implicit differentiation of the solution;
+3. the final solve from the best: safeguarded Gauss–Newton to the statistical tolerance
+   (`gauss_newton_converge`) for a concrete call, an optimistix least-squares solve (its
+   Gauss–Newton by default, or the given `solver`) when the call is traced, with implicit
+   differentiation of the solution;
 4. statuses, the noise level and the covariances.
 
 A batch is one `jax.vmap` inside one `eqx.filter_jit`: it compiles once per input shape.
