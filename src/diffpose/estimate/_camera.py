@@ -176,6 +176,30 @@ def _where_lin(pred, a: Linearisation, b: Linearisation) -> Linearisation:
     return jax.tree_util.tree_map(lambda x, y: jnp.where(pred, x, y), a, b)
 
 
+def _damped_step(lin: Linearisation, lam):
+    """The Levenberg-damped Gauss–Newton step at `lin` (zero where it is not finite), whether
+    it was finite, and the gradient `Jᵀr` (a list of 6)."""
+    jtj, g = lin.normal_equations()
+    damped = [[jtj[a][b] + (lam * jnp.maximum(jtj[a][a], 1e-12) + 1e-12 if a == b else 0.0)
+               for b in range(6)] for a in range(6)]
+    step = jnp.stack(_cholesky_solve(damped, [-gi for gi in g]))
+    finite = jnp.all(jnp.isfinite(step))
+    return jnp.where(finite, step, 0.0), finite, g
+
+
+def _try_step(pose: Pose, lin: Linearisation, cst, lam, step, markers, pixels, weights,
+              cam: Camera, allowed=True):
+    """Keep `pose.retract(step)` if it lowers the cost (and `allowed`), damping ×0.1; else
+    stay, damping ×10. Returns the new `(pose, lin, cost, lam)`."""
+    trial = pose.retract(step)
+    lin_t = linearise(trial, markers, pixels, weights, cam)
+    cost_t = lin_t.cost()
+    better = (cost_t < cst) & allowed
+    pose = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), trial, pose)
+    return (pose, _where_lin(better, lin_t, lin), jnp.where(better, cost_t, cst),
+            jnp.where(better, lam * 0.1, lam * 10.0))
+
+
 def gauss_newton(pose: Pose, markers, pixels, weights, cam: Camera, steps: int):
     """`steps` safeguarded Gauss–Newton (Levenberg-damped) iterations.
 
@@ -187,18 +211,8 @@ def gauss_newton(pose: Pose, markers, pixels, weights, cam: Camera, steps: int):
 
     def body(_, carry):
         pose, lin, cst, lam = carry
-        jtj, g = lin.normal_equations()
-        damped = [[jtj[a][b] + (lam * jnp.maximum(jtj[a][a], 1e-12) + 1e-12 if a == b else 0.0)
-                   for b in range(6)] for a in range(6)]
-        step = jnp.stack(_cholesky_solve(damped, [-gi for gi in g]))
-        step = jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0)
-        trial = pose.retract(step)
-        lin_t = linearise(trial, markers, pixels, weights, cam)
-        cost_t = lin_t.cost()
-        better = cost_t < cst
-        pose = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), trial, pose)
-        return (pose, _where_lin(better, lin_t, lin), jnp.where(better, cost_t, cst),
-                jnp.where(better, lam * 0.1, lam * 10.0))
+        step, _, _ = _damped_step(lin, lam)
+        return _try_step(pose, lin, cst, lam, step, markers, pixels, weights, cam)
 
     c0 = lin0.cost()
     lam0 = jnp.asarray(1e-6, dtype=c0.dtype)
@@ -227,21 +241,12 @@ def gauss_newton_converge(pose: Pose, markers, pixels, weights, cam: Camera, max
 
     def body(carry):
         pose, lin, cst, lam, k, _ = carry
-        jtj, g = lin.normal_equations()
-        damped = [[jtj[a][b] + (lam * jnp.maximum(jtj[a][a], 1e-12) + 1e-12 if a == b else 0.0)
-                   for b in range(6)] for a in range(6)]
-        step = jnp.stack(_cholesky_solve(damped, [-gi for gi in g]))
-        finite = jnp.all(jnp.isfinite(step))
-        step = jnp.where(finite, step, 0.0)
+        step, finite, g = _damped_step(lin, lam)
         predicted = -sum(g[a] * step[a] for a in range(6))
         done = finite & jnp.isfinite(cst) & (predicted <= rel_tol * cst / dof + abs_tol)
-        trial = pose.retract(step)
-        lin_t = linearise(trial, markers, pixels, weights, cam)
-        cost_t = lin_t.cost()
-        better = (cost_t < cst) & ~done
-        pose = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), trial, pose)
-        return (pose, _where_lin(better, lin_t, lin), jnp.where(better, cost_t, cst),
-                jnp.where(better, lam * 0.1, lam * 10.0), k + 1, done)
+        pose, lin, cst, lam = _try_step(pose, lin, cst, lam, step, markers, pixels, weights,
+                                        cam, allowed=~done)
+        return pose, lin, cst, lam, k + 1, done
 
     c0 = lin0.cost()
     lam0 = jnp.asarray(1e-6, dtype=c0.dtype)

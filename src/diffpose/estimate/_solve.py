@@ -351,9 +351,10 @@ def solve_sequence(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
             `None` estimates it from the residuals of all good frames of this call.
         solver: `None` (default), or an optimistix least-squares solver for the final solve.
             With `None` the final solve is safeguarded Gauss–Newton until the next step's
-            predicted cost decrease is below 1e-10 of the frame's noise level (the pose within
-            1e-5 of its SD of the optimum), on the analytic Jacobian; when the call is traced
-            (under `jax.jit`, `jax.grad`, `jax.vmap`) it is optimistix' Gauss–Newton
+            predicted cost decrease is below 1e-10 (float32: 1e-4) of the frame's noise
+            level (the pose within 1e-5 of its SD of the optimum), on the analytic
+            Jacobian; when the call is traced (under `jax.jit`, `jax.grad`, `jax.vmap`) it
+            is optimistix' Gauss–Newton
             (`default_solver`, tolerance 1e-10), whose implicit adjoint gives the gradients.
             Both reach the same optimum (tested to 1e-4 of the SD, same statuses).
         max_steps: the step limit of the final solve per frame (`NOT_CONVERGED` beyond).
