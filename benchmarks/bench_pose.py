@@ -124,7 +124,7 @@ def main(argv=None):
         "diffpose": run_diffpose(scene, args.repeats, not args.estimate_sigma),
     }
     if args.optimistix:
-        from diffpose.estimate._solve import default_solver
+        from diffpose.estimate import default_solver
 
         results["diffpose, optimistix solve"] = run_diffpose(
             scene, args.repeats, not args.estimate_sigma, solver=default_solver())

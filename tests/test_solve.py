@@ -233,7 +233,7 @@ def test_default_solve_and_optimistix_reach_the_same_optimum(body, tilted_geomet
     to 1e-5 of their SD and the same statuses, on a sequence with NaN frames, frames with 3
     beads, an absurd centroid and noise-free frames; a jitted call takes the optimistix path
     and agrees too."""
-    from diffpose.estimate._solve import default_solver
+    from diffpose.estimate import default_solver
 
     g = tilted_geometry
     _, noisy, clean = random_frames(body, g, 120, 0.2, seed=21)

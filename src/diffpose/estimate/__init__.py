@@ -23,6 +23,7 @@ from ._residuals import visibility
 from ._robust import outlier_flags, robust_sigma
 from ._smooth import solve_smoothed as solve_smoothed
 from ._solve import chi2_quantile, padded_length
+from ._solve import default_solver as default_solver
 from ._solve import initial_pose as initial_pose
 from ._solve import solve_pose as solve_pose
 from ._solve import solve_sequence as solve_sequence
