@@ -6,7 +6,8 @@ cameras, 25 frames of 1024², dark beads of ~2–3 px radius) with XMALab's 2D p
 reference (±0.5–1 px). For every frame and every bead XMALab tracked, the detector is given a
 prediction — XMALab's point in the previous frame ("previous"), or the same frame's point
 offset by 3 px in a random direction ("offset 3 px") — and a bead counts as found when the
-detection lies within 2 px of XMALab's point.
+detection lies within 2 px of XMALab's point. "full frame" is `detect_blobs` with no
+prediction (what `find_bodies` starts from): a point counts when a blob lies within 2 px.
 
 Simulated: `diffpose.simulate.simulate_edge_cases` (bone edges crossing beads, beads on
 cortical bone, overlapping pairs, clear beads; intensifier blur, glare, vignetting and
@@ -95,6 +96,22 @@ def score_real(frames, ref, params, mode, seed=0):
             1e3 * secs / len(frames))
 
 
+def score_full_frame(frames, ref, params):
+    """Full-frame detection (`detect_blobs`, no prediction: what `find_bodies` starts from):
+    share of XMALab's points within 2 px of a blob, median blob count per frame."""
+    hits = total = 0
+    counts = []
+    for t in range(len(frames)):
+        blobs = dp.detect_blobs(frames[t], RADIUS_PX, params=params, max_blobs=200)
+        counts.append(len(blobs))
+        vis = np.all(np.isfinite(ref[t]), axis=1)
+        if len(blobs):
+            d = np.linalg.norm(ref[t][vis][:, None] - blobs[None], axis=2).min(axis=1)
+            hits += int(np.count_nonzero(d < 2.0))
+        total += int(vis.sum())
+    return hits / total, total, float(np.median(counts))
+
+
 def score_sim(cine, params, seed=1):
     rng = np.random.default_rng(seed)
     truth = cine.truth["bone"]
@@ -158,6 +175,9 @@ def main():
                     v0 = int(np.clip(c[1] - size / 2, 0, frames.shape[1] - size))
                     overlay(frames[12], r, dets[12], OUT / f"detection_overlay_cam{cam}.png",
                             (u0, v0, size))
+        rate, total, nblobs = score_full_frame(frames, ref[cam], METHODS["tophat (default)"])
+        print(f"  cam{cam}  full frame   tophat (default)  {100 * rate:6.2f}% of {total:4d}"
+              f"   median {nblobs:.0f} blobs per frame")
     cine = dp.simulate.simulate_edge_cases(30, seed=0)
     print("Simulated edge-heavy set (simulate_edge_cases, 30 frames, JPEG q 60–95)")
     for label, params in METHODS.items():

@@ -179,6 +179,48 @@ def test_detect_blobs_full_frame_with_circular_field():
     assert len(blobs) <= vis.sum() + 3  # few false blobs on the textured field
 
 
+def _faint_beads_among_bone_edges(seed, n=240, amp=30.0):
+    """A field of noise (2 grey levels) crossed by dark cortical bands (40 grey levels) with 10
+    faint dark beads (amplitude 30, σ 1.5 px) at least 14 px from any band."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:n, 0:n].astype(float)
+    img = 150 + rng.normal(0, 2.0, (n, n))
+    near = np.zeros((n, n), bool)
+    for _ in range(10):
+        a, c = rng.uniform(0, np.pi), rng.uniform(-100, 100)
+        dist = np.abs((xx - n / 2) * np.cos(a) + (yy - n / 2) * np.sin(a) - c)
+        img -= 40 * (dist < rng.uniform(1.5, 4))
+        near |= dist < 14
+    pts: list = []
+    while len(pts) < 10:
+        u, v = rng.uniform(20, n - 20, 2)
+        if not near[int(v), int(u)] and all(np.hypot(u - a, v - b) > 20 for a, b in pts):
+            pts.append((u, v))
+            img -= amp * np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * 1.5**2))
+    return np.clip(np.round(img), 1, 255).astype(np.uint8), np.array(pts)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_full_frame_threshold_ignores_the_blank_area_around_the_field(seed):
+    """The detection threshold is a noise level of the image content: the same field inside a
+    small or a large blank margin (an intensifier's circular field fills under half of its
+    frame) gives the same blobs. A margin of exact zeros made the response's MAD 0 and the
+    threshold fell back on its SD, which anatomy inflates: faint beads of the real XROMM
+    video were lost (all 10 here, with the 240-px margin)."""
+    field, pts = _faint_beads_among_bone_edges(seed)
+    found = []
+    for pad in (8, 240):
+        img = np.zeros((field.shape[0] + 2 * pad,) * 2, np.uint8)
+        img[pad:-pad, pad:-pad] = field
+        assert np.mean(img == 0) > (0.8 if pad == 240 else 0.0)
+        blobs = detect_blobs(img, 2.5, params=DetectionParams(polarity="dark")) - pad
+        d = np.linalg.norm(pts[:, None] - blobs[None], axis=2).min(axis=1)
+        assert np.all(d < 0.5), (pad, d)
+        found.append(blobs[np.lexsort(blobs.T)])
+    assert found[0].shape == found[1].shape
+    np.testing.assert_allclose(found[0], found[1], atol=1e-9)
+
+
 @pytest.mark.parametrize("image,match", [
     (np.zeros((10, 10, 3)), "greyscale"),
     (np.zeros(10), "2D"),

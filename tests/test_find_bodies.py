@@ -269,8 +269,14 @@ def test_monte_carlo_identification_rate(kind, least):
 def test_real_video_blobs_match_xmalab_points():
     """On the real intensifier video the first stage (full-frame detection) must contain
     every bead XMALab tracked (within 2 px), so that identification has its beads to work
-    with. No calibration or 3D bead model exists for this video: the identification itself
-    cannot be checked on it (see docs/find_bodies.md)."""
+    with: issue 12's target is 99% of them in every frame of each camera. No calibration or 3D
+    bead model exists for this video: the identification itself cannot be checked on it (see
+    docs/find_bodies.md).
+
+    Half of each frame is the blank area outside the intensifier's circular field or
+    saturated soft tissue, where the filter response is exactly 0: counted in the noise
+    estimate it made the MAD 0 and the threshold too high for the faintest beads (4 of 250 in
+    camera 1, 1 in camera 2 were missed)."""
     cv2 = pytest.importorskip("cv2")
     import csv
 
@@ -278,12 +284,11 @@ def test_real_video_blobs_match_xmalab_points():
         rows = list(csv.reader(fh))
     header, values = rows[0], np.array(rows[1:], dtype=float)
     params = dp.DetectionParams(polarity="dark")
-    found = total = 0
     for cam in (1, 2):
+        found = total = 0
         cols = [k for k, h in enumerate(header) if f"_cam{cam}_" in h]
         cap = cv2.VideoCapture(str(next(DATA.glob(f"*cam{cam}_reduced.avi"))))
-        for f in range(0, 25, 6):
-            cap.set(cv2.CAP_PROP_POS_FRAMES, f)
+        for f in range(25):
             ok, frame = cap.read()
             assert ok
             grey = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
@@ -294,8 +299,9 @@ def test_real_video_blobs_match_xmalab_points():
             found += int(np.count_nonzero(d < 2.0))
             total += len(pts)
         cap.release()
-    assert total > 50
-    assert found / total >= 0.95, f"{found}/{total}"  # measured: 98.4% (cam1), 99.6% (cam2)
+        assert total == 250
+        # measured: 250 of 250 in both cameras (98.4% and 99.6% before the fix)
+        assert found / total >= 0.99, f"camera {cam}: {found}/{total}"
 
 
 def test_track_starts_by_itself_on_a_knee_cine():

@@ -470,6 +470,13 @@ def detect_blobs(image, radius_px: float, *, params: DetectionParams | None = No
     sample = resp[::4, ::4] if inner is None else resp[inner][::16]
     if sample.size == 0:
         return np.zeros((0, 2))
+    # A response of exactly 0 is an image flat over the whole kernel: the blank area outside an
+    # intensifier's circular field (half of the real XROMM frames) or a saturated one. It says
+    # nothing about the noise; counted, it drove the MAD to 0 and the SD (inflated by the
+    # anatomy) set the threshold, which lost the faintest beads of the real video.
+    informative = sample[sample != 0]
+    if informative.size >= max(64, sample.size // 20):
+        sample = informative
     med = float(np.median(sample))
     mad = float(robust_sigma(sample))
     if not mad > 0:
