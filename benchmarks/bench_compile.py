@@ -1,10 +1,11 @@
-"""First-call (compile) and warm run time with and without XLA's CPU fusion emitters.
+"""First-call (compile) and warm run time with and without the fast-compile XLA settings.
 
 The flag is process-wide and read when JAX's backend starts, so each measurement runs in a
 fresh child process (`--child`), alternating the two settings `--repeats` times:
-- `default`: `XLA_FLAGS` as given (jax 0.10's CPU fusion emitters on);
-- `fast`: `--xla_cpu_use_fusion_emitters=false` (what the `diffpose` command and the test
-  suite set, `diffpose/_cache.py`).
+- `default`: `XLA_FLAGS` as given (jax 0.10's CPU fusion emitters on, LLVM level 2);
+- `fast`: `--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=1` (what
+  `dp.use_fast_cpu_compile()` sets, as the `diffpose` command and the test suite do:
+  `diffpose/_cache.py`).
 
 Each child, with the persistent compilation cache off: `dp.solve_sequence` and
 `dp.solve_smoothed` on a 51-frame knee (`motion_case("knee", fps=250, duration_s=0.2)`) —
@@ -23,7 +24,7 @@ import subprocess
 import sys
 import time
 
-FLAG = "--xla_cpu_use_fusion_emitters=false"
+FLAGS = ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=1")
 
 
 def child():
@@ -67,8 +68,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.child:
         return child()
-    base = os.environ.get("XLA_FLAGS", "").replace(FLAG, "").strip()
-    settings = {"default": base, "fast": f"{base} {FLAG}".strip()}
+    base = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if f not in FLAGS)
+    settings = {"default": base, "fast": " ".join([base, *FLAGS]).strip()}
     runs = {k: [] for k in settings}
     print(f"# bench_compile: {os.cpu_count()} CPUs; load average before {os.getloadavg()}")
     for _ in range(args.repeats):

@@ -506,7 +506,7 @@ def main(argv=None) -> int:
         return 2
     from ._cache import use_fast_cpu_compile
 
-    use_fast_cpu_compile()  # before the first JAX computation: compiles ~35% faster
+    use_fast_cpu_compile()  # before the first JAX computation: compiles ~35-40% faster
     if os.environ.get("DIFFPOSE_NO_CACHE", "") in ("", "0"):
         from ._cache import enable_compilation_cache
 
