@@ -1,6 +1,6 @@
 """First-call (compile) and warm run time with and without the fast-compile XLA settings.
 
-The flag is process-wide and read when JAX's backend starts, so each measurement runs in a
+The flags are process-wide and read when JAX's backend starts, so each measurement runs in a
 fresh child process (`--child`), alternating the two settings `--repeats` times:
 - `default`: `XLA_FLAGS` as given (jax 0.10's CPU fusion emitters on, LLVM level 2);
 - `fast`: `--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=1` (what

@@ -32,12 +32,11 @@ def enable_compilation_cache(path=None) -> Path:
 # - LLVM's optimisation level 1 instead of 2: a little more (solve_sequence's first call
 #   8.4-9.6 s vs 9.1-9.9 s in four alternating pairs on 2026-12-23, i.e. 0.90-1.0x), 10,001-frame
 #   solves equally fast, and the tracking step converges to the same optimum (cost equal to 16
-#   digits). Level 0 would
-#   compile in 0.58x but runs 2.5-3.7x slower and computes the cost ~1000 ulp off (the tracking
-#   step then stops at a gradient of 1.6e-7 instead of 4e-13 of |J| |r|): not used.
+#   digits). Level 0 would compile in 0.58x but runs 2.5-3.7x slower and computes the cost
+#   ~1000 ulp off (the tracking step then stops at a gradient of 1.6e-7 instead of 4e-13 of
+#   |J| |r|): not used.
 FAST_COMPILE_FLAGS = {"xla_cpu_use_fusion_emitters": "--xla_cpu_use_fusion_emitters=false",
                       "xla_backend_optimization_level": "--xla_backend_optimization_level=1"}
-FAST_COMPILE_FLAG = FAST_COMPILE_FLAGS["xla_cpu_use_fusion_emitters"]
 
 
 def use_fast_cpu_compile() -> bool:
