@@ -114,8 +114,8 @@ def test_compiles_once_per_shape(body, geometry, monkeypatch):
     from diffpose.estimate import _solve
 
     calls = []
-    original = _solve._solve_frame
-    monkeypatch.setattr(_solve, "_solve_frame", lambda *a: calls.append(1) or original(*a))
+    original = _solve._solve_frames
+    monkeypatch.setattr(_solve, "_solve_frames", lambda *a: calls.append(1) or original(*a))
     _, a, _ = random_frames(body, geometry, 17, 0.1, seed=9)
     _, b, _ = random_frames(body, geometry, 17, 0.1, seed=10)
     dp.solve_sequence(body, a, geometry)

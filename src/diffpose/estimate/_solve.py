@@ -7,9 +7,9 @@ eqs. 11–12 replaced by its maximum-likelihood counterpart, the reprojection er
 2. a few safeguarded Gauss–Newton steps with an analytic Jacobian on each hypothesis (fixed
    count, so a batch of frames runs as dense vectorised arithmetic);
 3. the final solve from the best: safeguarded Gauss–Newton to the statistical tolerance
-   (`gauss_newton_converge`) for a concrete call, an optimistix least-squares solve (its
-   Gauss–Newton by default, or the given `solver`) when the call is traced, with implicit
-   differentiation of the solution;
+   for a concrete call (steps 2 and 3 as one loop over the batch: `_multistart.py`), an
+   optimistix least-squares solve (its Gauss–Newton by default, or the given `solver`) when
+   the call is traced, with implicit differentiation of the solution;
 4. statuses, the noise level and the covariances.
 
 A batch is one `jax.vmap` inside one `eqx.filter_jit`: it compiles once per input shape.
@@ -35,12 +35,12 @@ from ..geometry.so3 import left_jacobian_apply
 from ._camera import (
     Camera,
     gauss_newton,
-    gauss_newton_converge,
     linearise,
     spd_inverse_lists,
     usum,
 )
 from ._fit import PoseFit
+from ._multistart import solve_from_starts
 from ._sop import body_axes, is_collinear, mirror_pose, sop_hypotheses, weighted_spread
 from ._status import Status
 from ._validate import as_float_array, check_inputs
@@ -141,10 +141,7 @@ def _refined_hypotheses(markers, axes, px, w, cam, gn_steps, init=None, mirror=F
     have merged into one flat valley, lands part-way along it: either way the solver learns
     how far the likelihood really extends along the weakest direction.
     """
-    if init is None:
-        hyps = sop_hypotheses(markers, px, w, cam, axes)
-    else:
-        hyps = Pose(jnp.stack([init.quaternion_wxyz] * 2), jnp.stack([init.translation_mm] * 2))
+    hyps = _starts(markers, axes, px, w, cam, init)
     poses, costs = jax.vmap(lambda h: gauss_newton(h, markers, px, w, cam, gn_steps))(hyps)
     costs = jnp.where(jnp.isfinite(costs), costs, jnp.inf)
     if mirror:
@@ -161,8 +158,9 @@ def _refined_hypotheses(markers, axes, px, w, cam, gn_steps, init=None, mirror=F
     return poses, costs, jnp.argmin(costs)
 
 
-def _solve_frame(markers, axes, pixels, visible, init, cam, solver, max_steps,
-                 gn_steps) -> dict[str, Any]:
+def _frame_inputs(markers, pixels, visible, cam):
+    """Per frame: what the solve uses. A frame with too few or collinear markers is solved
+    on harmless stand-in pixels (`_canonical_pixels`) and its result discarded."""
     nvis = usum(visible.astype(jnp.int32))
     _, scatter = weighted_spread(markers, visible.astype(markers.dtype))
     enough = nvis >= 4
@@ -171,38 +169,48 @@ def _solve_frame(markers, axes, pixels, visible, init, cam, solver, max_steps,
     w = jnp.where(usable, visible, True).astype(markers.dtype)
     px = jnp.where(usable, jnp.where(visible[:, None], pixels, cam.pp), _canonical_pixels(
         markers, cam))
+    return dict(nvis=nvis, enough=enough, degenerate=degenerate, usable=usable, w=w, px=px)
 
+
+def _starts(markers, axes, px, w, cam, init):
+    """The two starting hypotheses `(2,)`: scaled-orthographic, or `init` twice."""
+    if init is None:
+        return sop_hypotheses(markers, px, w, cam, axes)
+    return Pose(jnp.stack([init.quaternion_wxyz] * 2), jnp.stack([init.translation_mm] * 2))
+
+
+def _frame_optimistix(markers, axes, pixels, visible, init, cam, solver, max_steps, gn_steps):
+    """One frame by optimistix from the best refined hypothesis (the traced path)."""
+    inp = _frame_inputs(markers, pixels, visible, cam)
+    px, w = inp["px"], inp["w"]
     hposes, hcosts, k = _refined_hypotheses(markers, axes, px, w, cam, gn_steps, init,
                                             mirror=True)
     start = jax.lax.stop_gradient(hposes[k])
-    # the two candidates that did not start the solve
+    y0 = jnp.zeros(6, markers.dtype)
+    sol = optx.least_squares(
+        _optx_residual, solver, y0, args=(start, markers, px, w, cam),
+        max_steps=max_steps, throw=False,
+    )
+    pose = start.retract(sol.value)
+    done = sol.result == optx.RESULTS.successful
+    lin = linearise(pose, markers, px, w, cam)
+    return _frame_outputs(inp, visible, hposes, hcosts, k, pose, lin, sol.stats["num_steps"],
+                          done, gn_steps)
+
+
+def _frame_outputs(inp, visible, hposes, hcosts, k, pose, lin, num_steps, done,
+                   gn_steps) -> dict[str, Any]:
+    """Per frame: the solution's cost, covariance, residuals and its separation from the
+    two candidates that did not start the solve."""
+    usable, nvis = inp["usable"], inp["nvis"]
+    res, front, cst = lin.residuals(), lin.front, lin.cost()
+    converged = done & jnp.isfinite(cst)
+    behind = jnp.any(~front & (inp["w"] > 0))
+    jtj, _ = lin.normal_equations()
+    cov_unit = spd_inverse_lists(jtj)
     rest = jnp.where(k == 0, jnp.array([1, 2]), jnp.where(k == 1, jnp.array([0, 2]),
                                                          jnp.array([0, 1])))
     others = jax.lax.stop_gradient(hposes[rest])
-
-    if solver is None:
-        # the default for concrete inputs: Gauss–Newton to the statistical tolerance (see
-        # `solve_sequence`); no gradient is asked of this path
-        # float32 resolves the cost to ~1e-7 of itself: its tolerance sits above that
-        rel, tiny = ((GN_REL_TOL, GN_ABS_TOL_PX2) if markers.dtype == jnp.float64
-                     else (GN_REL_TOL_F32, GN_ABS_TOL_PX2_F32))
-        pose, _, num_steps, done = gauss_newton_converge(start, markers, px, w, cam, max_steps,
-                                                         rel, tiny)
-    else:
-        y0 = jnp.zeros(6, markers.dtype)
-        sol = optx.least_squares(
-            _optx_residual, solver, y0, args=(start, markers, px, w, cam),
-            max_steps=max_steps, throw=False,
-        )
-        pose = start.retract(sol.value)
-        done = sol.result == optx.RESULTS.successful
-        num_steps = sol.stats["num_steps"]
-    lin = linearise(pose, markers, px, w, cam)
-    res, front, cst = lin.residuals(), lin.front, lin.cost()
-    converged = done & jnp.isfinite(cst)
-    behind = jnp.any(~front & (w > 0))
-    jtj, _ = lin.normal_equations()
-    cov_unit = spd_inverse_lists(jtj)
     alt_cost = hcosts[rest]
     # How far the other candidates ended up, in the metric of this solution's information
     # (unit noise): the squared Mahalanobis distance that the covariance assigns them, which
@@ -215,10 +223,32 @@ def _solve_frame(markers, axes, pixels, visible, init, cam, solver, max_steps,
     return dict(
         pose=pose, alt=others, cost=cst, alt_cost=alt_cost, separation=separation,
         converged=converged & usable, behind=behind, cov_unit=cov_unit, nvis=nvis,
-        enough=enough, degenerate=degenerate, usable=usable,
+        enough=inp["enough"], degenerate=inp["degenerate"], usable=usable,
         steps=num_steps + gn_steps, residuals=resid_out,
         rms=jnp.sqrt(cst / jnp.maximum(nvis, 1)),
     )
+
+
+def _solve_frames(markers, axes, pixels, visible, init, cam, solver, max_steps, gn_steps):
+    """All frames of a batch: per-frame outputs stacked on a leading axis."""
+    in_axes = None if init is None else (0 if init.batch_shape else None)
+    if solver is not None:
+        frame = lambda p, v, i: _frame_optimistix(markers, axes, p, v, i, cam,  # noqa: E731
+                                                  solver, max_steps, gn_steps)
+        return jax.vmap(frame, in_axes=(0, 0, in_axes))(pixels, visible, init)
+    # the default for concrete inputs: Gauss–Newton to the statistical tolerance (see
+    # `solve_sequence`); no gradient is asked of this path
+    # float32 resolves the cost to ~1e-7 of itself: its tolerance sits above that
+    rel, tiny = ((GN_REL_TOL, GN_ABS_TOL_PX2) if markers.dtype == jnp.float64
+                 else (GN_REL_TOL_F32, GN_ABS_TOL_PX2_F32))
+    inp = jax.vmap(lambda p, v: _frame_inputs(markers, p, v, cam))(pixels, visible)
+    hyps = jax.vmap(lambda x, v, i: _starts(markers, axes, x, v, cam, i),
+                    in_axes=(0, 0, in_axes))(inp["px"], inp["w"], init)
+    hposes, hcosts, k, pose, lin, num_steps, done = solve_from_starts(
+        markers, axes, inp["px"], inp["w"], cam, hyps, gn_steps, max_steps, rel, tiny)
+    return jax.vmap(lambda i, v, hp, hc, kk, p, ln, ns, d: _frame_outputs(
+        i, v, hp, hc, kk, p, ln, ns, d, gn_steps))(inp, visible, hposes, hcosts, k, pose, lin,
+                                                   num_steps, done)
 
 
 @eqx.filter_jit
@@ -237,10 +267,7 @@ def _solve_batch(markers, pixels, visible, init, cam, sigma_px, max_rms_px, ambi
 def _solve_batch_all(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
                      ambiguity_threshold, solver, max_steps, gn_steps, extent=None):
     axes = body_axes(markers)
-    frame = lambda p, v, i: _solve_frame(markers, axes, p, v, i, cam, solver, max_steps,  # noqa
-                                         gn_steps)
-    in_axes = (0, 0, None if init is None else (0 if init.batch_shape else None))
-    out = jax.vmap(frame, in_axes=in_axes)(pixels, visible, init)
+    out = _solve_frames(markers, axes, pixels, visible, init, cam, solver, max_steps, gn_steps)
 
     dtype = markers.dtype
     dof = 2.0 * out["nvis"].astype(dtype) - 6.0
