@@ -504,14 +504,13 @@ def initial_pose(body: RigidBody, pixels, geometry: XrayGeometry, mask=None,
 @eqx.filter_jit
 def _initial_batch(markers, pixels, visible, cam, gn_steps):
     axes = body_axes(markers)
-
-    def one(px, v):
-        w = v.astype(markers.dtype)
-        px = jnp.where(v[:, None], px, cam.pp)
-        poses, _, k = _refined_hypotheses(markers, axes, px, w, cam, gn_steps, mirror=True)
-        p = poses[k]
-        ok = jnp.sum(v) >= 4
-        return Pose(jnp.where(ok, p.quaternion_wxyz, jnp.nan),
-                    jnp.where(ok, p.translation_mm, jnp.nan))
-
-    return jax.vmap(one)(pixels, visible)
+    w = visible.astype(markers.dtype)
+    px = jnp.where(visible[..., None], pixels, cam.pp)
+    hyps = jax.vmap(lambda x, v: _starts(markers, axes, x, v, cam, None))(px, w)
+    # the refined hypotheses alone (no converging steps): the loop of `solve_sequence`
+    poses, _, k, _, _, _, _ = solve_from_starts(markers, axes, px, w, cam, hyps, gn_steps, 0,
+                                                0.0, 0.0)
+    rows = jnp.arange(px.shape[0])
+    ok = (jnp.sum(visible, axis=-1) >= 4)[:, None]
+    return Pose(jnp.where(ok, poses.quaternion_wxyz[rows, k], jnp.nan),
+                jnp.where(ok, poses.translation_mm[rows, k], jnp.nan))
