@@ -258,3 +258,72 @@ def test_default_solve_and_optimistix_reach_the_same_optimum(body, tilted_geomet
     np.testing.assert_array_equal(np.asarray(jitted.status), np.asarray(ref.status))
     np.testing.assert_allclose(np.asarray(jitted.pose.translation_mm)[ok],
                                np.asarray(ref.pose.translation_mm)[ok], atol=1e-9)
+
+
+def _loop_against_reference(b, px, geometry, steps):
+    from diffpose.estimate import _solve
+    from diffpose.estimate._camera import Camera, gauss_newton_converge
+    from diffpose.estimate._multistart import solve_from_starts
+    from diffpose.estimate._sop import body_axes
+
+    cam = Camera.from_geometry(geometry)
+    markers = jnp.asarray(b.markers_mm)
+    axes = body_axes(markers)
+    visible = jnp.asarray(np.all(np.isfinite(px), -1))
+    inp = jax.vmap(lambda p, v: _solve._frame_inputs(markers, p, v, cam))(jnp.asarray(px),
+                                                                           visible)
+    x, w = inp["px"], inp["w"]
+    hyps = jax.vmap(lambda p, v: _solve._starts(markers, axes, p, v, cam, None))(x, w)
+    poses, costs, k, pose, lin, num, done = solve_from_starts(
+        markers, axes, x, w, cam, hyps, steps, 64, 1e-10, 1e-12)
+
+    def reference(p, v):
+        hp, hc, kk = _solve._refined_hypotheses(markers, axes, p, v, cam, steps, mirror=True)
+        return hp, hc, kk, gauss_newton_converge(hp[kk], markers, p, v, cam, 64, 1e-10, 1e-12)
+
+    hp, hc, kk, (rpose, rcost, rnum, rdone) = jax.vmap(reference)(x, w)
+    # frames too sparse to solve run on stand-in pixels whose costs tie at ~1e-22 and are
+    # discarded: compared where the result is used
+    use = np.asarray(inp["usable"])
+
+    def same(a, b, **tol):
+        a, b = np.asarray(a)[use], np.asarray(b)[use]
+        if tol:
+            np.testing.assert_allclose(a, b, **tol)
+        else:
+            np.testing.assert_array_equal(a, b)
+
+    same(k, kk)
+    same(num, rnum)
+    same(done, rdone)
+    same(costs, hc, rtol=1e-9)
+    same(poses.translation_mm, hp.translation_mm, atol=1e-7)
+    same(pose.translation_mm, rpose.translation_mm, atol=1e-7)
+    same(pose.quaternion_wxyz, rpose.quaternion_wxyz, atol=1e-10)
+    # the returned linearisation is the solution's
+    same(jax.vmap(lambda q: q.cost())(lin), rcost, rtol=1e-9)
+    return use
+
+
+def test_batch_loop_matches_the_per_frame_reference(body, tilted_geometry):
+    """`solve_from_starts` (one loop over the batch, shared iteration counter) gives what the
+    per-frame functions it replaces give: `_refined_hypotheses(..., mirror=True)` and then
+    `gauss_newton_converge` from the best; on a planar body near face-on (where the mirror
+    start matters), frames with NaN and 3 beads, an absurd centroid, and gn_steps 0 and 3."""
+    g = tilted_geometry
+    rng = np.random.default_rng(31)
+    with pytest.warns(dp.CoplanarMarkersWarning):
+        planar = dp.RigidBody(np.c_[rng.uniform(-15, 15, (6, 2)), np.zeros(6)])
+    n = 40
+    centre = np.asarray(g.source_mm) + 800.0 * np.asarray(g.detector_normal)
+    near_face_on = dp.Pose.from_rotvec(rng.normal(size=(n, 3)) * 0.1,
+                                       centre + rng.uniform(-10, 10, (n, 3)))
+    for b, truth in ((body, random_frames(body, g, n, 0.2, seed=32)[0]), (planar, near_face_on)):
+        px = np.asarray(dp.project(g, truth.apply(b.markers_mm)))
+        px = px + rng.normal(0, 0.2, px.shape)
+        px[3] = np.nan
+        px[5, :-3] = np.nan
+        px[7, 0] += 60.0
+        for steps in (0, 3):
+            use = _loop_against_reference(b, px, g, steps)
+            assert use.sum() == n - 2

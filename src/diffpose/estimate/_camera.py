@@ -238,6 +238,10 @@ def gauss_newton_converge(pose: Pose, markers, pixels, weights, cam: Camera, max
     `cost / dof` plus `abs_tol` (px²), i.e. the pose is within `√rel_tol` of its SD of the
     optimum. A `lax.while_loop`: under `vmap` the loop runs while any frame is unconverged,
     so a batch already at its optima pays one linearisation and one 6 × 6 solve per frame.
+
+    `solve_sequence` runs the same iterations inside `_multistart.solve_from_starts` (one
+    loop over the batch for the starts and this solve); this per-frame form is the
+    reference its test compares with.
     """
     lin0 = linearise(pose, markers, pixels, weights, cam)
     dof = jnp.maximum(2.0 * usum(weights) - 6.0, 1.0)
