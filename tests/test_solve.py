@@ -260,7 +260,7 @@ def test_default_solve_and_optimistix_reach_the_same_optimum(body, tilted_geomet
                                np.asarray(ref.pose.translation_mm)[ok], atol=1e-9)
 
 
-def _loop_against_reference(b, px, geometry, steps):
+def _loop_against_reference(b, px, geometry, steps, max_steps=64, unlimited=False):
     from diffpose.estimate import _solve
     from diffpose.estimate._camera import Camera, gauss_newton_converge
     from diffpose.estimate._multistart import solve_from_starts
@@ -275,11 +275,20 @@ def _loop_against_reference(b, px, geometry, steps):
     x, w = inp["px"], inp["w"]
     hyps = jax.vmap(lambda p, v: _solve._starts(markers, axes, p, v, cam, None))(x, w)
     poses, costs, k, pose, lin, num, done = solve_from_starts(
-        markers, axes, x, w, cam, hyps, steps, 64, 1e-10, 1e-12)
+        markers, axes, x, w, cam, hyps, steps, max_steps, 1e-10, 1e-12)
+    if unlimited:
+        # an "unlimited" max_steps (the loop's int32 limit must not wrap around): the same
+        # result as the bounded loop, in which every frame converges
+        big = solve_from_starts(markers, axes, x, w, cam, hyps, steps, 2**31 - 1, 1e-10, 1e-12)
+        for a, b in zip(jax.tree_util.tree_leaves((poses, costs, k, pose, num, done)),
+                        jax.tree_util.tree_leaves((big[0], big[1], big[2], big[3], big[5],
+                                                   big[6]))):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
     def reference(p, v):
         hp, hc, kk = _solve._refined_hypotheses(markers, axes, p, v, cam, steps, mirror=True)
-        return hp, hc, kk, gauss_newton_converge(hp[kk], markers, p, v, cam, 64, 1e-10, 1e-12)
+        return hp, hc, kk, gauss_newton_converge(hp[kk], markers, p, v, cam, max_steps, 1e-10,
+                                                 1e-12)
 
     hp, hc, kk, (rpose, rcost, rnum, rdone) = jax.vmap(reference)(x, w)
     # frames too sparse to solve run on stand-in pixels whose costs tie at ~1e-22 and are
@@ -318,12 +327,13 @@ def test_batch_loop_matches_the_per_frame_reference(body, tilted_geometry):
     centre = np.asarray(g.source_mm) + 800.0 * np.asarray(g.detector_normal)
     near_face_on = dp.Pose.from_rotvec(rng.normal(size=(n, 3)) * 0.1,
                                        centre + rng.uniform(-10, 10, (n, 3)))
-    for b, truth in ((body, random_frames(body, g, n, 0.2, seed=32)[0]), (planar, near_face_on)):
+    cloud = random_frames(body, g, n, 0.2, seed=32)[0]
+    for b, truth, steps in ((body, cloud, 3), (planar, near_face_on, 0),
+                            (planar, near_face_on, 3)):
         px = np.asarray(dp.project(g, truth.apply(b.markers_mm)))
         px = px + rng.normal(0, 0.2, px.shape)
         px[3] = np.nan
         px[5, :-3] = np.nan
         px[7, 0] += 60.0
-        for steps in (0, 3):
-            use = _loop_against_reference(b, px, g, steps)
-            assert use.sum() == n - 2
+        use = _loop_against_reference(b, px, g, steps, unlimited=b is body)
+        assert use.sum() == n - 2

@@ -40,7 +40,8 @@ def solve_from_starts(markers, axes, px, w, cam: Camera, hyps: Pose, gn_steps: i
     g = int(gn_steps)
     load1, load2, load3 = g, 2 * g + 1, 3 * g + 2
     first = 3 * g + 3  # the first converging iteration
-    limit = first + int(max_steps)
+    # (the counter is int32: an "unlimited" max_steps near 2³¹ must not wrap the limit)
+    limit = min(first + int(max_steps), 2**31 - 1)
     dof = jnp.maximum(2.0 * jax.vmap(usum)(w) - 6.0, 1.0)
     lam0 = jnp.asarray(1e-6, dtype)
     cost_batch = jax.vmap(lambda p, x, v: linearise(p, markers, x, v, cam).cost())
