@@ -34,13 +34,6 @@ def usum(values):
     return total
 
 
-def usums(values) -> list:
-    """`[usum(v) for v in values]` for a list of `(n,)` arrays, as one `usum` of their
-    `(n, k)` stack: the same additions in the same order, a graph a fraction of the size."""
-    total = usum(jnp.stack(values, axis=-1))
-    return [total[i] for i in range(len(values))]
-
-
 class Camera(eqx.Module):
     """`uv = pp + f * c_xy / c_z` with `c = frame @ (p - source)`: an `XrayGeometry` unpacked
     for the projection kernel of `diffpose.geometry.projection`."""

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from ..geometry import Pose
 from ..geometry import so3 as _so3
-from ._camera import Camera, _cholesky_factor, _cholesky_substitute, usum, usums
+from ._camera import Camera, _cholesky_factor, _cholesky_substitute, usum
 
 
 def body_axes(markers):
@@ -39,13 +39,10 @@ def body_axes(markers):
 def weighted_spread(markers, weights):
     """Weighted centroid (3 scalars) and scatter matrix (3×3 nested lists) of the visible
     markers (sums unrolled over markers, see `_camera.usum`)."""
-    sums = usums([weights] + [weights * markers[:, k] for k in range(3)])
-    wsum = jnp.maximum(sums[0], 1e-12)
-    centroid = [sums[1 + k] / wsum for k in range(3)]
+    wsum = jnp.maximum(usum(weights), 1e-12)
+    centroid = [usum(weights * markers[:, k]) / wsum for k in range(3)]
     d = [(markers[:, k] - centroid[k]) for k in range(3)]
-    pairs = [(a, b) for a in range(3) for b in range(a, 3)]
-    upper = dict(zip(pairs, usums([weights * d[a] * d[b] for a, b in pairs])))
-    scatter = [[upper[min(a, b), max(a, b)] for b in range(3)] for a in range(3)]
+    scatter = [[usum(weights * d[a] * d[b]) for b in range(3)] for a in range(3)]
     return centroid, scatter
 
 
@@ -78,25 +75,18 @@ def _sym_eig2(a, b, d):
 
 def sop_hypotheses(markers, pixels, weights, cam: Camera, axes):
     """The two scaled-orthographic poses (world-from-body), stacked on a leading axis of 2."""
+    centroid, _ = weighted_spread(markers, weights)
+    wsum = jnp.maximum(usum(weights), 1e-12)
     xn = (pixels[:, 0] - cam.pp[0]) / cam.f[0]
     yn = (pixels[:, 1] - cam.pp[1]) / cam.f[1]
-    # the sums over markers, batched (`usums`): weights, centroid, mean ray slope
-    first = usums([weights] + [weights * markers[:, k] for k in range(3)]
-                  + [weights * xn, weights * yn])
-    wsum = jnp.maximum(first[0], 1e-12)
-    centroid = [first[1 + k] / wsum for k in range(3)]
-    xm, ym = first[4] / wsum, first[5] / wsum
+    xm, ym = usum(weights * xn) / wsum, usum(weights * yn) / wsum
     d = [markers[:, k] - centroid[k] for k in range(3)]
     e = [axes[0, j] * d[0] + axes[1, j] * d[1] + axes[2, j] * d[2] for j in range(3)]
-    pairs = [(a, b) for a in range(3) for b in range(a, 3)]
-    second = usums([weights * e[a] * e[b] for a, b in pairs]
-                   + [weights * e[a] * (xn - xm) for a in range(3)]
-                   + [weights * e[a] * (yn - ym) for a in range(3)])
-    upper = dict(zip(pairs, second[:6]))
-    gram = [[upper[min(a, b), max(a, b)] for b in range(3)] for a in range(3)]
+    gram = [[usum(weights * e[a] * e[b]) for b in range(3)] for a in range(3)]
     ridge = 1e-12 * (gram[0][0] + gram[1][1] + gram[2][2])
     gram = [[gram[a][b] + (ridge if a == b else 0.0) for b in range(3)] for a in range(3)]
-    rx, ry = second[6:9], second[9:12]
+    rx = [usum(weights * e[a] * (xn - xm)) for a in range(3)]
+    ry = [usum(weights * e[a] * (yn - ym)) for a in range(3)]
     factor = _cholesky_factor(gram)
     cx, cy = _cholesky_substitute(factor, rx), _cholesky_substitute(factor, ry)
     # B = [[cx0, cx1], [cy0, cy1]]; B Bᵀ:
