@@ -221,6 +221,55 @@ def test_full_frame_threshold_ignores_the_blank_area_around_the_field(seed):
     np.testing.assert_allclose(found[0], found[1], atol=1e-9)
 
 
+def _beads_on_hard_bands(seed, n=240, amp=40.0):
+    """A noise field (2 grey levels) crossed by 5 hard-edged dark bands 3-8 px wide and 40 grey
+    levels deep, with 10 dark beads (amplitude `amp`, σ 1.5 px) centred on a band."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:n, 0:n].astype(float)
+    img = 150 + rng.normal(0, 2.0, (n, n))
+    inside = np.zeros((n, n), bool)
+    for _ in range(5):
+        a, c, w = rng.uniform(0, np.pi), rng.uniform(-100, 100), rng.uniform(3, 8)
+        dist = np.abs((xx - n / 2) * np.cos(a) + (yy - n / 2) * np.sin(a) - c)
+        img -= 40 * (dist < w / 2)
+        inside |= dist < w / 2 - 0.5
+    pts: list = []
+    while len(pts) < 10:
+        u, v = rng.uniform(20, n - 20, 2)
+        if inside[int(round(v)), int(round(u))] and all(np.hypot(u - a, v - b) > 20
+                                                        for a, b in pts):
+            pts.append((u, v))
+            img -= amp * np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * 1.5**2))
+    return np.clip(np.round(img), 1, 255).astype(np.uint8), np.array(pts)
+
+
+def test_beads_on_hard_bands_are_found_by_the_line_pass():
+    """A bead sitting on a hard dark band as wide as itself merges with the band into one
+    component that fails the area/shape tests (the disc top-hat keeps a band narrower than its
+    disc): 13 of 300 such beads were found. The windows rejected that way are looked at again
+    with the bands removed by line openings; beads away from bands keep their result."""
+    from diffpose.images import _detect
+
+    params = DetectionParams(polarity="dark")
+    found = errs = 0
+    err = []
+    for seed in range(8):
+        img, pts = _beads_on_hard_bands(seed)
+        pred = pts + np.random.default_rng(seed).normal(0, 1.0, pts.shape)
+        d = detect_markers(img, pred, 2.5, params=params)
+        e = np.linalg.norm(d.centroids_px - pts, axis=1)
+        found += int(np.sum(d.found & (e < 2.0)))
+        errs += int(np.sum(d.found & (e >= 2.0)))
+        err += list(e[d.found & (e < 2.0)])
+        # the first pass alone loses them (reason 3: rejected by area/shape)
+        first = _detect._candidates(img, -1.0, pred, np.full(len(pts), 2.5), params,
+                                    second=False)
+        assert np.mean(first[4] == 3) >= 0.7
+    assert found >= 0.85 * 80, found
+    assert errs <= 4, errs
+    assert np.median(err) < 0.3, np.median(err)
+
+
 @pytest.mark.parametrize("image,match", [
     (np.zeros((10, 10, 3)), "greyscale"),
     (np.zeros(10), "2D"),

@@ -38,9 +38,11 @@ __all__ = ["DetectionParams", "Detections", "detect_markers", "detect_blobs", "l
 
 from ._detect_params import DetectionParams, Detections
 from ._filters import (
+    _FIT_MARGIN,
     _as_image,
     _fit_centroids,
     _gather,
+    _line_opening,
     _log_filter,
     _radii,
     _refine_centroids,
@@ -49,6 +51,8 @@ from ._filters import (
 )
 
 _SPLIT_SEP = 1.2
+_FLOOR_FRAC = 0.15
+_STAND_FRAC = 0.3
 _SPLIT_FRAC = 0.3
 _SPLIT_BLUR = 0.2
 # two maxima are two beads only with a valley between them: the response on the segment
@@ -140,7 +144,8 @@ def _split_components(num, labels, stats, resp, radii_px, s: int):
     return nxt, labels, stats
 
 
-def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ksize: int):
+def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ksize: int,
+                  lines: int = 0):
     """Candidates of `k` windows of side `s` that share one kernel size, in one pass.
 
     The windows (with a kernel-sized margin of real image context; indices clipped at the image
@@ -151,11 +156,17 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
     Returns `(owner, u, v, area, mean, reason)`: per candidate the window index, component
     centroid (eqs. 8–9), area and mean intensity (original polarity); per window a reason
     code (0 some candidate, 1 outside, 2 no component, 3 all rejected).
+
+    `lines > 0` (the second pass of `_candidates`): after the top-hat, what line segments of
+    `lines` px fit under in some direction is removed too (`_line_opening`: a hard band as
+    wide as a bead, which the disc does not remove and which merges with a bead sitting on it
+    into one component that fails the area and shape tests), and the components' centroids
+    are weighted by that residual instead of the window's intensities.
     """
     rows, cols = img.shape
     k = centres.shape[0]
     th = params.tophat_for(float(radii.max()))
-    m = ksize // 2 + 2 * th  # context for the LoG and for the top-hat's opening
+    m = ksize // 2 + 2 * th + lines  # context for the LoG and for the openings
     half = s // 2
     big = s + 2 * m
     c0 = np.rint(centres[:, 0]).astype(np.int64) - half
@@ -171,6 +182,13 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
         mosaic = cv2.medianBlur(mosaic, params.median_px)
         patches = np.ascontiguousarray(mosaic.reshape(big, k, big).transpose(1, 0, 2))
     residual = _tophat(mosaic, th)
+    if lines:
+        # the significance floor stays that of the first pass (the window with its bands):
+        # the band-free residual's own noise level is so low that the bands' digitised
+        # edges and crossings would pass it
+        first = _log_filter(residual, ksize, params.log_sigma_px)
+        first = first.reshape(big, k, big).transpose(1, 0, 2)[:, m:m + s, m:m + s]
+        residual = residual - _line_opening(residual, lines)
     resp = _log_filter(residual, ksize, params.log_sigma_px)
     resp = resp.reshape(big, k, big).transpose(1, 0, 2)[:, m:m + s, m:m + s]
     if th:
@@ -224,18 +242,39 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
     vals = np.zeros((s, k, s + 1), np.float32)
     vals[:, :, :s] = win.transpose(1, 0, 2)
     vals = vals.ravel()
+    if lines:  # centroid weights: the bead above the band, not the band
+        wv = np.zeros((s, k, s + 1), np.float32)
+        wv[:, :, :s] = residual.reshape(big, k, big)[m:m + s, :, m:m + s]
+        wv = wv.ravel()
+        # a bead stands above the band by a good part of its whole contrast in the window;
+        # the cap that the openings leave of a large blob (a dome with a top narrower than
+        # the segments) or of a band's digitised edge is a small part of what it sits on
+        base = np.median(win.reshape(k, -1), axis=1)
+        top_line = np.full(num, -np.inf, np.float32)
+        np.maximum.at(top_line, flat, wv)
+        top_raw = np.full(num, -np.inf, np.float32)
+        np.maximum.at(top_raw, flat, vals)
+        own = (stats[1:, 0] // (s + 1)).astype(np.int64)
+        stands = top_line[1:] >= _STAND_FRAC * (top_raw[1:] - base[own])
+    else:
+        wv = vals
+        stands = True
     # significance: a component's peak LoG response must stand `min_snr` robust SDs above the
     # window's typical response (pure noise or smooth anatomy otherwise yields "beads")
     peak_resp = np.full(num, -np.inf, np.float32)
     np.maximum.at(peak_resp, flat, rv.ravel())
     # (pixels outside the image count as 0, the zero-sum kernel's response to a flat level)
-    rflat = np.where(inside, resp, 0.0).reshape(k, -1)
+    rflat = np.where(inside, first if lines else resp, 0.0).reshape(k, -1)
     med = np.median(rflat, axis=1)
     mad = robust_sigma(rflat, axis=1)
     floor = med + params.min_snr * np.maximum(mad, 1e-12)
+    if lines:
+        r2 = np.where(inside, resp, 0.0).reshape(k, -1)
+        floor = np.maximum(np.median(r2, 1) + params.min_snr * robust_sigma(r2, axis=1),
+                           _FLOOR_FRAC * floor)
     mins = np.full(num, np.inf, np.float32)
-    np.minimum.at(mins, flat, vals)
-    wts = (vals - mins[flat]).astype(np.float64)
+    np.minimum.at(mins, flat, wv)
+    wts = (wv - mins[flat]).astype(np.float64)
     # image coordinates of every mosaic pixel
     col_in = np.tile(np.arange(s + 1), k)
     owner_col = np.repeat(np.arange(k), s + 1)
@@ -257,7 +296,8 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
     a_ref = np.pi * blob_r * blob_r
     ext = np.maximum.reduce([u - left, left + w - 1 - u, v - top, top + h - 1 - v])
     keep = ((area >= params.min_area_ratio * a_ref) & (area <= params.max_area_ratio * a_ref)
-            & (ext <= blob_r + params.shape_margin_px) & (peak_resp[1:] > floor[owner]))
+            & (ext <= blob_r + params.shape_margin_px) & (peak_resp[1:] > floor[owner])
+            & stands)
     has_comp = np.zeros(k, bool)
     has_comp[owner] = True
     has_keep = np.zeros(k, bool)
@@ -267,8 +307,48 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
     return (owner[keep], u[keep], v[keep], area[keep], sign * smean[keep] / area[keep], reason)
 
 
-def _candidates(img, sign, centres, radii, params: DetectionParams, window_px=None):
-    """Candidates of all windows (grouped by window and kernel size)."""
+def _line_length(radius_px: float) -> int:
+    """Length (px, odd) of the line segments of the second pass: longer than a bead of
+    `radius_px` is wide with its blur (so that no segment fits under the bead alone)."""
+    return 2 * math.ceil(1.5 * radius_px + 2.0) + 1
+
+
+def _fit_lined(img, sign, uv, radii, params: DetectionParams):
+    """`_fit_centroids` for candidates of the second pass: the bead profile fitted on the
+    image without the band (top-hat, then `_line_opening` removed), where the fit's local
+    plane cannot follow a band's two edges. One mosaic of tiles around the beads."""
+    k = uv.shape[0]
+    if k == 0:
+        return uv
+    r_max = float(radii.max())
+    th = params.tophat_for(r_max)
+    lines = _line_length(r_max)
+    half = int(math.ceil(r_max + _FIT_MARGIN)) + 2 * th + lines + 2
+    big = 2 * half + 1
+    cu = np.rint(uv[:, 0]).astype(np.int64)
+    cv = np.rint(uv[:, 1]).astype(np.int64)
+    patches = _gather(img, cv - half, cu - half, big).astype(np.float32)
+    if sign < 0:
+        np.negative(patches, out=patches)
+    mosaic = np.ascontiguousarray(patches.transpose(1, 0, 2).reshape(big, k * big))
+    if params.median_px:
+        mosaic = cv2.medianBlur(mosaic, params.median_px)
+    residual = _tophat(mosaic, th)
+    residual = residual - _line_opening(residual, lines)
+    at = np.stack([uv[:, 0] - cu + half + np.arange(k) * big, uv[:, 1] - cv + half], axis=1)
+    fit = _fit_centroids(residual, 1.0, at, radii, split=True)
+    return uv + (fit - at)
+
+
+def _candidates(img, sign, centres, radii, params: DetectionParams, window_px=None,
+                second: bool = True):
+    """Candidates of all windows (grouped by window and kernel size).
+
+    A window whose components all failed the area/shape/significance tests (reason 3) is
+    looked at a second time with the line openings of `_window_group(lines=...)` (method
+    "tophat" only): a bead on a hard band as wide as itself. Windows found in the first pass
+    keep its result exactly. Returns `(owner, uv, area, mean, reason, lined)`, `lined` True
+    for the candidates of the second pass."""
     k = centres.shape[0]
     # beads of similar size (within 30%) share one window and kernel size (those of the
     # largest): one mosaic, one filter and one labelling call per group
@@ -284,13 +364,20 @@ def _candidates(img, sign, centres, radii, params: DetectionParams, window_px=No
         r_max = float(radii[sel].max())
         s = params.window_for(r_max) if window_px is None else int(window_px) | 1
         s = min(s, 2 * max(img.shape) + 1)  # larger windows only cost memory
-        *cand, why = _window_group(img, sign, centres[sel], radii[sel], params, s,
-                                   params.kernel_size_for(r_max))
+        ksize = params.kernel_size_for(r_max)
+        *cand, why = _window_group(img, sign, centres[sel], radii[sel], params, s, ksize)
         reason[sel] = why
         cand[0] = sel[cand[0]]
-        parts.append(cand)
-    owner, u, v, area, mean = (np.concatenate([p[q] for p in parts]) for q in range(5))
-    return owner, np.stack([u, v], axis=1), area, mean, reason
+        parts.append(cand + [np.zeros(len(cand[0]), bool)])
+        again = sel[why == 3] if second and params.method == "tophat" else sel[:0]
+        if again.size:
+            *cand, why = _window_group(img, sign, centres[again], radii[again], params, s,
+                                       ksize, lines=_line_length(r_max))
+            reason[again] = np.where(why == 0, 0, reason[again])
+            cand[0] = again[cand[0]]
+            parts.append(cand + [np.ones(len(cand[0]), bool)])
+    owner, u, v, area, mean, lined = (np.concatenate([p[q] for p in parts]) for q in range(6))
+    return owner, np.stack([u, v], axis=1), area, mean, reason, lined
 
 
 def _ordinal(values: np.ndarray) -> np.ndarray:
@@ -378,15 +465,17 @@ def detect_markers(image, predicted_px, radius_px, *, params: DetectionParams | 
     mean = np.full(n, np.nan)
     score = np.full(n, np.nan)
     done = np.zeros(n, bool)
+    lined = np.zeros(n, bool)
     idx = np.nonzero(finite)[0]
     if idx.size:
-        owner_a, uv, c_area, c_mean, why = _candidates(img, sign, pred[idx], radii[idx], params,
-                                                      window_px)
+        owner_a, uv, c_area, c_mean, why, c_lined = _candidates(img, sign, pred[idx],
+                                                                radii[idx], params, window_px)
         reason[idx] = why
         owner_a = idx[owner_a]
         np.add.at(ncand, owner_a, 1)
     else:
         owner_a = np.empty(0, np.int64)
+        c_lined = np.zeros(0, bool)
     if owner_a.size:
         if params.centroid == "refined":
             th = np.array([params.tophat_for(r) for r in radii[owner_a]])
@@ -396,6 +485,14 @@ def detect_markers(image, predicted_px, radius_px, *, params: DetectionParams | 
                                             params.refine_steps, params.median_px, int(t),
                                             split=params.method == "tophat")
         dist = np.hypot(uv[:, 0] - pred[owner_a, 0], uv[:, 1] - pred[owner_a, 1])
+        if np.any(c_lined):
+            # the line pass looks for a bead on a band at its prediction: its candidates far
+            # from it are mostly the bands' crossings and digitised edges
+            near = ~c_lined | (dist <= 2.0 * radii[owner_a] + 1.0)
+            owner_a, uv, c_area, c_mean, c_lined, dist = (
+                x[near] for x in (owner_a, uv, c_area, c_mean, c_lined, dist))
+            ncand = np.bincount(owner_a, minlength=n).astype(np.int32)
+            reason[(ncand == 0) & (reason == 0)] = 3
         sc = np.ones(owner_a.size)  # a window's only candidate ranks first on every count
         for m in np.nonzero(ncand > 1)[0]:
             sel = owner_a == m
@@ -414,6 +511,7 @@ def detect_markers(image, predicted_px, radius_px, *, params: DetectionParams | 
             if any((u - tu) ** 2 + (v - tv) ** 2 < tr * tr for tu, tv, tr in taken):
                 continue
             done[m] = True
+            lined[m] = c_lined[k]
             cent[m] = (u, v)
             area[m], mean[m], score[m] = c_area[k], c_mean[k], sc[k]
             taken.append((u, v, float(max(radii[m], 1.0))))
@@ -421,8 +519,11 @@ def detect_markers(image, predicted_px, radius_px, *, params: DetectionParams | 
         # the profile fit for the chosen blobs only (the ranking above used the component
         # centroids; the fit moves a centroid by a fraction of a pixel)
         sel = np.nonzero(done)[0]
-        cent[sel] = _fit_centroids(img, sign, cent[sel], radii[sel], median_px=params.median_px,
-                                   split=params.method == "tophat")
+        fitted = _fit_centroids(img, sign, cent[sel], radii[sel], median_px=params.median_px,
+                                split=params.method == "tophat")
+        band = lined[sel]
+        fitted[band] = _fit_lined(img, sign, cent[sel][band], radii[sel][band], params)
+        cent[sel] = fitted
     reason[(~done) & (reason == 0)] = 4
     return Detections(centroids_px=cent, found=done, area_px=area, mean_intensity=mean,
                       score=score, num_candidates=ncand, reason=reason)
@@ -507,8 +608,8 @@ def detect_blobs(image, radius_px: float, *, params: DetectionParams | None = No
             break
     pts = pts[keep]
     win = max(2 * int(math.ceil(2.5 * radius + params.log_sigma_px)) + 1, 9)
-    owner, uv, _, _, _ = _candidates(img, sign, pts, np.full(len(pts), radius), params,
-                                     window_px=win)
+    owner, uv, _, _, _, lined = _candidates(img, sign, pts, np.full(len(pts), radius),
+                                            params, window_px=win, second=False)
     if owner.size == 0:
         return np.zeros((0, 2))
     # per peak, its candidate nearest the peak; then drop duplicates (strongest peak first)
@@ -517,20 +618,26 @@ def detect_blobs(image, radius_px: float, *, params: DetectionParams | None = No
     for q in np.lexsort((d, owner)):
         best.setdefault(int(owner[q]), q)
     found: list[tuple[float, float]] = []
+    found_lined: list[bool] = []
     for peak in sorted(best):
         u, v = uv[best[peak]]
         if any((u - a) ** 2 + (v - b) ** 2 < radius * radius for a, b in found):
             continue
         found.append((float(u), float(v)))
+        found_lined.append(bool(lined[best[peak]]))
         if len(found) >= max_blobs:
             break
     uv = np.asarray(found, dtype=np.float64).reshape(-1, 2)
+    on_band = np.asarray(found_lined, bool)
     if params.centroid == "refined":
         uv = _refine_centroids(img, sign, uv, np.full(len(uv), radius), params.refine_steps,
                                params.median_px, params.tophat_for(radius),
                                split=params.method == "tophat")
     if params.centroid == "fit":
-        uv = _fit_centroids(img, sign, uv, np.full(len(uv), radius),
-                            median_px=params.median_px, split=params.method == "tophat")
+        rad = np.full(len(uv), radius)
+        fitted = _fit_centroids(img, sign, uv, rad, median_px=params.median_px,
+                                split=params.method == "tophat")
+        fitted[on_band] = _fit_lined(img, sign, uv[on_band], rad[on_band], params)
+        uv = fitted
 
     return uv

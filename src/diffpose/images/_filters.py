@@ -82,6 +82,43 @@ def _log_filter(img: np.ndarray, size: int, sigma: float) -> np.ndarray:
 
 
 _DISCS: dict = {}
+_LINES: dict = {}
+
+# orientations of the line openings (`_line_opening`): a band of width w fits a line of
+# length L tilted δ from it while δ ≤ asin(w / L); 8 steps of 22.5° cover bands from 3 px up
+# at L = 15 (δ ≤ 11.25°)
+_LINE_ANGLES = 8
+
+
+def _line_kernels(length: int) -> list:
+    """Digital line segments of `length` px (odd) through the centre of a `length²` kernel,
+    one per orientation (0°, 22.5°, …)."""
+    ks = _LINES.get(length)
+    if ks is None:
+        half = length // 2
+        t = np.arange(-half, half + 1, dtype=np.float64)
+        ks = []
+        for q in range(_LINE_ANGLES):
+            a = math.pi * q / _LINE_ANGLES
+            k = np.zeros((length, length), np.uint8)
+            k[np.rint(half + t * math.sin(a)).astype(int),
+              np.rint(half + t * math.cos(a)).astype(int)] = 1
+            ks.append(k)
+        _LINES[length] = ks
+    return ks
+
+
+def _line_opening(img: np.ndarray, length: int) -> np.ndarray:
+    """Supremum over orientations of the grey openings of `img` (float32) by line segments of
+    `length` px: what a segment that long fits under in some direction — a band, a bone edge's
+    ridge, a wire — stays, a bead narrower than `length` in every direction is removed.
+    `img − _line_opening(img, L)` keeps the beads and drops the bands they sit on. Reach
+    `length` px (callers keep that margin of real context)."""
+    out = np.full_like(img, -np.inf)
+    for k in _line_kernels(length):
+        np.maximum(out, cv2.morphologyEx(img, cv2.MORPH_OPEN, k,
+                                         borderType=cv2.BORDER_REPLICATE), out=out)
+    return out
 
 
 def _tophat(img: np.ndarray, radius: int) -> np.ndarray:
