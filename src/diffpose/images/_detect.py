@@ -33,6 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from ..estimate import robust_sigma
+from ..estimate._robust import MAD_TO_SIGMA
 
 __all__ = ["DetectionParams", "Detections", "detect_markers", "detect_blobs", "log_kernel"]
 
@@ -266,7 +267,7 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
     # (pixels outside the image count as 0, the zero-sum kernel's response to a flat level)
     rflat = np.where(inside, first if lines else resp, 0.0).reshape(k, -1)
     med = np.median(rflat, axis=1)
-    mad = robust_sigma(rflat, axis=1)
+    mad = MAD_TO_SIGMA * np.median(np.abs(rflat - med[:, None]), axis=1)  # robust_sigma
     floor = med + params.min_snr * np.maximum(mad, 1e-12)
     if lines:
         r2 = np.where(inside, resp, 0.0).reshape(k, -1)

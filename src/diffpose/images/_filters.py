@@ -343,7 +343,8 @@ def _fit_centroids(img, sign: float, uv: np.ndarray, radius: np.ndarray, iters: 
         beta = np.exp(p[:, 7:8])
         dx, dy = x - p[:, 4:5], y - p[:, 5:6]
         q = np.maximum(0.5 * (dx * dx + dy * dy) / s2, 1e-12)
-        qb = q ** beta
+        lq = np.log(q)
+        qb = np.exp(beta * lq)  # q ** β (exp and log: ~2x faster than the power)
         g = np.exp(-qb)
         ag = p[:, 3:4] * g
         r = w * (p[:, 0:1] + p[:, 1:2] * x + p[:, 2:3] * y + ag - z)
@@ -356,7 +357,7 @@ def _fit_centroids(img, sign: float, uv: np.ndarray, radius: np.ndarray, iters: 
         jac[:, 4] = dq * dx / s2
         jac[:, 5] = dq * dy / s2
         jac[:, 6] = dq * 2.0 * q
-        jac[:, 7] = -w * ag * qb * np.log(q) * beta
+        jac[:, 7] = -w * ag * qb * lq * beta
         return r, jac
 
     lam = np.full(k, 1e-3)
