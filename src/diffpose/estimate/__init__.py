@@ -20,7 +20,7 @@ from ._information import crlb as crlb
 from ._residuals import ray_residuals as ray_residuals
 from ._residuals import reprojection_residuals as reprojection_residuals
 from ._residuals import visibility
-from ._robust import outlier_flags, robust_sigma
+from ._robust import MAD_TO_SIGMA, outlier_flags, robust_sigma
 from ._smooth import solve_smoothed as solve_smoothed
 from ._solve import chi2_quantile, padded_length
 from ._solve import default_solver as default_solver

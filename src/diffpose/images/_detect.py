@@ -32,8 +32,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from ..estimate import robust_sigma
-from ..estimate._robust import MAD_TO_SIGMA
+from ..estimate import MAD_TO_SIGMA, robust_sigma
 
 __all__ = ["DetectionParams", "Detections", "detect_markers", "detect_blobs", "log_kernel"]
 
