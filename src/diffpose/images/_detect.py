@@ -144,6 +144,27 @@ def _split_components(num, labels, stats, resp, radii_px, s: int):
     return nxt, labels, stats
 
 
+def _window_mosaic(img, sign, r0, c0, size: int, median_px: int):
+    """Square `size` patches of `img` with top-left corners `(r0, c0)` (indices clipped at the
+    border, i.e. replicated), beads made bright (`sign`), laid side by side in one float32
+    mosaic `(size, k · size)`, median-filtered when `median_px`."""
+    patches = _gather(img, r0, c0, size).astype(np.float32)
+    if sign < 0:
+        np.negative(patches, out=patches)
+    mosaic = np.ascontiguousarray(patches.transpose(1, 0, 2).reshape(size, -1))
+    if median_px:
+        mosaic = cv2.medianBlur(mosaic, median_px)
+    return mosaic
+
+
+def _noise_floor(resp, min_snr: float):
+    """Per row of `resp (k, p)`: its median plus `min_snr` robust SDs (`robust_sigma`, taken
+    about the same median)."""
+    med = np.median(resp, axis=1)
+    mad = MAD_TO_SIGMA * np.median(np.abs(resp - med[:, None]), axis=1)
+    return med + min_snr * np.maximum(mad, 1e-12)
+
+
 def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ksize: int,
                   lines: int = 0):
     """Candidates of `k` windows of side `s` that share one kernel size, in one pass.
@@ -174,13 +195,8 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
     off = np.arange(-m, s + m)
     cc = c0[:, None] + off[None, :]
     rr = r0[:, None] + off[None, :]
-    patches = _gather(img, r0 - m, c0 - m, big).astype(np.float32)
-    if sign < 0:
-        np.negative(patches, out=patches)
-    mosaic = np.ascontiguousarray(patches.transpose(1, 0, 2).reshape(big, k * big))
-    if params.median_px:
-        mosaic = cv2.medianBlur(mosaic, params.median_px)
-        patches = np.ascontiguousarray(mosaic.reshape(big, k, big).transpose(1, 0, 2))
+    mosaic = _window_mosaic(img, sign, r0 - m, c0 - m, big, params.median_px)
+    patches = mosaic.reshape(big, k, big).transpose(1, 0, 2)
     residual = _tophat(mosaic, th)
     if lines:
         # the significance floor stays that of the first pass (the window with its bands):
@@ -239,6 +255,7 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
         sv[:, :, :s] = sharp.transpose(1, 0, 2)
         num, labels, stats = _split_components(num, labels, stats, sv.reshape(s, -1), radii, s)
     flat = cast("npt.NDArray[np.int32]", labels).ravel()  # CV_32S labels
+    owner = (stats[1:, 0] // (s + 1)).astype(np.int64)  # each component's window
     vals = np.zeros((s, k, s + 1), np.float32)
     vals[:, :, :s] = win.transpose(1, 0, 2)
     vals = vals.ravel()
@@ -254,8 +271,7 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
         np.maximum.at(top_line, flat, wv)
         top_raw = np.full(num, -np.inf, np.float32)
         np.maximum.at(top_raw, flat, vals)
-        own = (stats[1:, 0] // (s + 1)).astype(np.int64)
-        stands = top_line[1:] >= _STAND_FRAC * (top_raw[1:] - base[own])
+        stands = top_line[1:] >= _STAND_FRAC * (top_raw[1:] - base[owner])
     else:
         wv = vals
         stands = True
@@ -264,14 +280,11 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
     peak_resp = np.full(num, -np.inf, np.float32)
     np.maximum.at(peak_resp, flat, rv.ravel())
     # (pixels outside the image count as 0, the zero-sum kernel's response to a flat level)
-    rflat = np.where(inside, first if lines else resp, 0.0).reshape(k, -1)
-    med = np.median(rflat, axis=1)
-    mad = MAD_TO_SIGMA * np.median(np.abs(rflat - med[:, None]), axis=1)  # robust_sigma
-    floor = med + params.min_snr * np.maximum(mad, 1e-12)
+    floor = _noise_floor(np.where(inside, first if lines else resp, 0.0).reshape(k, -1),
+                         params.min_snr)
     if lines:
-        r2 = np.where(inside, resp, 0.0).reshape(k, -1)
-        floor = np.maximum(np.median(r2, 1) + params.min_snr * robust_sigma(r2, axis=1),
-                           _FLOOR_FRAC * floor)
+        floor = np.maximum(_noise_floor(np.where(inside, resp, 0.0).reshape(k, -1),
+                                        params.min_snr), _FLOOR_FRAC * floor)
     mins = np.full(num, np.inf, np.float32)
     np.minimum.at(mins, flat, wv)
     wts = (wv - mins[flat]).astype(np.float64)
@@ -286,7 +299,6 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
     sv = np.bincount(flat, wts * gv, num)[1:]
     smean = np.bincount(flat, vals, num)[1:]
     x, y, w, h, area = (stats[1:, q].astype(np.float64) for q in range(5))
-    owner = (stats[1:, 0] // (s + 1)).astype(np.int64)
     left = c0[owner] + (x - owner * (s + 1))
     top = r0[owner] + y
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -327,12 +339,7 @@ def _fit_lined(img, sign, uv, radii, params: DetectionParams):
     big = 2 * half + 1
     cu = np.rint(uv[:, 0]).astype(np.int64)
     cv = np.rint(uv[:, 1]).astype(np.int64)
-    patches = _gather(img, cv - half, cu - half, big).astype(np.float32)
-    if sign < 0:
-        np.negative(patches, out=patches)
-    mosaic = np.ascontiguousarray(patches.transpose(1, 0, 2).reshape(big, k * big))
-    if params.median_px:
-        mosaic = cv2.medianBlur(mosaic, params.median_px)
+    mosaic = _window_mosaic(img, sign, cv - half, cu - half, big, params.median_px)
     residual = _tophat(mosaic, th)
     residual = residual - _line_opening(residual, lines)
     at = np.stack([uv[:, 0] - cu + half + np.arange(k) * big, uv[:, 1] - cv + half], axis=1)
@@ -608,8 +615,8 @@ def detect_blobs(image, radius_px: float, *, params: DetectionParams | None = No
             break
     pts = pts[keep]
     win = max(2 * int(math.ceil(2.5 * radius + params.log_sigma_px)) + 1, 9)
-    owner, uv, _, _, _, lined = _candidates(img, sign, pts, np.full(len(pts), radius),
-                                            params, window_px=win, second=False)
+    owner, uv, _, _, _, _ = _candidates(img, sign, pts, np.full(len(pts), radius), params,
+                                        window_px=win, second=False)
     if owner.size == 0:
         return np.zeros((0, 2))
     # per peak, its candidate nearest the peak; then drop duplicates (strongest peak first)
@@ -618,26 +625,20 @@ def detect_blobs(image, radius_px: float, *, params: DetectionParams | None = No
     for q in np.lexsort((d, owner)):
         best.setdefault(int(owner[q]), q)
     found: list[tuple[float, float]] = []
-    found_lined: list[bool] = []
     for peak in sorted(best):
         u, v = uv[best[peak]]
         if any((u - a) ** 2 + (v - b) ** 2 < radius * radius for a, b in found):
             continue
         found.append((float(u), float(v)))
-        found_lined.append(bool(lined[best[peak]]))
         if len(found) >= max_blobs:
             break
     uv = np.asarray(found, dtype=np.float64).reshape(-1, 2)
-    on_band = np.asarray(found_lined, bool)
     if params.centroid == "refined":
         uv = _refine_centroids(img, sign, uv, np.full(len(uv), radius), params.refine_steps,
                                params.median_px, params.tophat_for(radius),
                                split=params.method == "tophat")
     if params.centroid == "fit":
-        rad = np.full(len(uv), radius)
-        fitted = _fit_centroids(img, sign, uv, rad, median_px=params.median_px,
-                                split=params.method == "tophat")
-        fitted[on_band] = _fit_lined(img, sign, uv[on_band], rad[on_band], params)
-        uv = fitted
+        uv = _fit_centroids(img, sign, uv, np.full(len(uv), radius),
+                            median_px=params.median_px, split=params.method == "tophat")
 
     return uv
