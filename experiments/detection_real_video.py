@@ -14,6 +14,12 @@ cortical bone, overlapping pairs, clear beads; intensifier blur, glare, vignetti
 distortion; JPEG quality 60–95), predictions = truth offset by 0–3 px; found within 2 px of
 the truth, centroid errors of the found beads.
 
+Hard bands: `tests/test_detect.py::_beads_on_hard_bands` (5 hard-edged dark bands 3-8 px wide
+and 40 grey levels deep through a 240² noise field, 10 beads as dark centred on them; 30
+frames), predictions = truth + N(0, 1 px): `detect_markers` with and without its second look
+(line openings) at windows whose components all failed the area/shape tests. Printed without
+the real data too.
+
 Run: `python experiments/detection_real_video.py` (about a minute); overlays of a few real
 frames go to `experiments/output/detection_overlay_cam*.png` (green: XMALab, red: detected).
 """
@@ -21,6 +27,7 @@ frames go to `experiments/output/detection_overlay_cam*.png` (green: XMALab, red
 from __future__ import annotations
 
 import csv
+import functools
 import pathlib
 import sys
 import time
@@ -153,9 +160,53 @@ def overlay(frame, ref, det, path, box):
     cv2.imwrite(str(path), img)
 
 
+def score_hard_bands(frames=30):
+    """(found within 2 px, wrong blob, centroid errors of the found) over `frames` frames of
+    beads on hard bands, `detect_markers` with (`second=True`) and without its second look."""
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
+    from test_detect import _beads_on_hard_bands
+
+    from diffpose.images import _detect
+
+    params = dp.DetectionParams(polarity="dark")
+    out = {}
+    real = _detect._candidates
+    for second in (False, True):
+        # the first pass alone: detect_markers' candidates without the second look
+        _detect._candidates = functools.partial(real, second=second)
+        try:
+            found = wrong = total = 0
+            err = []
+            for seed in range(frames):
+                img, pts = _beads_on_hard_bands(seed)
+                pred = pts + np.random.default_rng(seed).normal(0, 1.0, pts.shape)
+                d = dp.detect_markers(img, pred, RADIUS_PX, params=params)
+                e = np.linalg.norm(d.centroids_px - pts, axis=1)
+                found += int(np.sum(d.found & (e < 2.0)))
+                wrong += int(np.sum(d.found & (e >= 2.0)))
+                total += len(pts)
+                err += list(e[d.found & (e < 2.0)])
+        finally:
+            _detect._candidates = real
+        out[second] = (found, wrong, total, np.asarray(err))
+    return out
+
+
+def print_hard_bands():
+    print("Beads on hard bands (tests' _beads_on_hard_bands, 30 frames, prediction + N(0, 1 px))")
+    for second, (found, wrong, total, err) in score_hard_bands().items():
+        label = "with the second look" if second else "first pass only"
+        errs = (f"centroid error median {np.median(err):.3f}, 90th pct "
+                f"{np.percentile(err, 90):.3f}, 99th pct {np.percentile(err, 99):.3f} px"
+                if err.size >= 20 else "")
+        print(f"  {label:<22} found {found:3d} of {total}, wrong blob {wrong:2d}   {errs}")
+
+
 def main():
     if not DATA.is_dir():
-        sys.exit(f"no data at {DATA}")
+        print(f"no data at {DATA}: the real-video rows are skipped")
+        print_hard_bands()
+        return
     OUT.mkdir(exist_ok=True)
     markers, ref = read_points(DATA / "trial01_2dpts.csv")
     print("Real XROMM video (found within 2 px of XMALab's point; median distance of those)")
@@ -191,6 +242,7 @@ def main():
         s = (kinds != "overlap") & found
         print(f"    all but overlap: median {np.median(err[s]):.3f} px, 99th pct "
               f"{np.percentile(err[s], 99):.3f} px")
+    print_hard_bands()
 
 
 if __name__ == "__main__":
