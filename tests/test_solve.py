@@ -12,9 +12,10 @@ def rot_err(a, b):
 
 
 def test_noise_free_recovery_any_orientation(body, tilted_geometry):
-    truth, _, clean = random_frames(body, tilted_geometry, 300, 0.0, seed=3)
+    # 500 frames: the size bucket of test_well_spread_layout_is_not_ambiguous (one compile)
+    truth, _, clean = random_frames(body, tilted_geometry, 500, 0.0, seed=3)
     fit = dp.solve_sequence(body, clean, tilted_geometry, sigma_px=0.1)
-    assert fit.pose.batch_shape == (300,)
+    assert fit.pose.batch_shape == (500,)
     assert np.all(np.asarray(fit.status) == dp.Status.OK)
     err = np.asarray(truth.local(fit.pose))
     assert np.abs(err[:, :3]).max() < 1e-8 and np.abs(err[:, 3:]).max() < 1e-6
@@ -117,13 +118,45 @@ def test_compiles_once_per_shape(body, geometry, monkeypatch):
     original = _solve._solve_frames
     monkeypatch.setattr(_solve, "_solve_frames", lambda *a: calls.append(1) or original(*a))
     _, a, _ = random_frames(body, geometry, 17, 0.1, seed=9)
-    _, b, _ = random_frames(body, geometry, 17, 0.1, seed=10)
+    _, b, _ = random_frames(body, geometry, 20, 0.1, seed=10)
     dp.solve_sequence(body, a, geometry)
     traced = len(calls)
     dp.solve_sequence(body, b, geometry)
     other = dp.RigidBody(np.asarray(body.markers_mm) * 1.1, name="other")
-    dp.solve_sequence(other, b, geometry)
+    # other lengths of the same size bucket (17-20 frames) and other marker positions: no new
+    # trace (the padding is dropped outside the solve's executable)
+    for num in (18, 19):
+        fit = dp.solve_sequence(other, b[:num], geometry)
+        assert fit.pose.translation_mm.shape == (num, 3)
+    # nor do the options that are numbers: sigma_px and max_rms_px given or not, other step
+    # counts of the default solve
+    for kw in (dict(sigma_px=0.1), dict(max_rms_px=0.5), dict(gn_steps=1, max_steps=9),
+               dict(sigma_px=0.2, max_rms_px=1.0, gn_steps=0)):
+        fit = dp.solve_sequence(body, b, geometry, **kw)
+        assert np.all(np.asarray(fit.status) == dp.Status.OK), kw
     assert len(calls) == traced
+
+
+def test_initial_pose_compiles_once_per_size_bucket(body, geometry, monkeypatch):
+    from diffpose.estimate import _solve
+
+    calls = []
+    original = _solve._starts
+    monkeypatch.setattr(_solve, "_starts", lambda *a: calls.append(1) or original(*a))
+    truth, px, _ = random_frames(body, geometry, 20, 0.1, seed=14)
+    first = dp.initial_pose(body, px[:17], geometry)
+    traced = len(calls)
+    for num, steps in ((18, 3), (20, 3), (19, 0), (17, 7)):
+        pose = dp.initial_pose(body, px[:num], geometry, gn_steps=steps)
+        assert pose.translation_mm.shape == (num, 3)
+        err = np.linalg.norm(np.asarray(pose.translation_mm) - np.asarray(truth.translation_mm)
+                             [:num], axis=1)
+        assert np.all(err < 30.0), (num, steps, err.max())
+    assert len(calls) == traced
+    # the padding does not change a frame's result
+    again = dp.initial_pose(body, px[:18], geometry)
+    np.testing.assert_array_equal(np.asarray(again.translation_mm)[:17],
+                                  np.asarray(first.translation_mm))
 
 
 def test_float32_inputs_work(body, geometry):
@@ -169,6 +202,8 @@ def test_bad_input_messages(body, geometry):
         dp.solve_sequence(body, noisy, geometry, init=bad_init)
     with pytest.raises(ValueError, match="max_steps"):
         dp.solve_sequence(body, noisy, geometry, max_steps=0)
+    with pytest.raises(ValueError, match="gn_steps"):
+        dp.solve_sequence(body, noisy, geometry, gn_steps=2**29)
     with pytest.raises(ValueError, match=r"shape \(n, 2\)"):
         dp.solve_pose(body, noisy, geometry)
     inf_px = noisy.copy()

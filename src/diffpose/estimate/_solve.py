@@ -251,17 +251,31 @@ def _solve_frames(markers, axes, pixels, visible, init, cam, solver, max_steps, 
                                                    num_steps, done)
 
 
-@eqx.filter_jit
 def _solve_batch(markers, pixels, visible, init, cam, sigma_px, max_rms_px, ambiguity_threshold,
                  solver, max_steps, gn_steps, keep=None, extent=None):
     """`keep`: None (all frames), an int `k` (the first `k`: drop padding) or "single"
     (frame 0 without its batch axis)."""
-    fit = _solve_batch_all(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
+    fit = _solve_batch_jit(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
                            ambiguity_threshold, solver, max_steps, gn_steps, extent)
-    # slicing inside jit: one dispatch instead of one per field
     if keep is None:
         return fit
-    return fit[0] if keep == "single" else fit[:keep]
+    return _take(fit, keep)
+
+
+@eqx.filter_jit
+def _solve_batch_jit(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
+                     ambiguity_threshold, solver, max_steps, gn_steps, extent=None):
+    return _solve_batch_all(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
+                            ambiguity_threshold, solver, max_steps, gn_steps, extent)
+
+
+@eqx.filter_jit
+def _take(tree, keep):
+    """The first `keep` frames of every field (or frame 0 without its batch axis for
+    `"single"`), in one dispatch. A separate executable from the solve, so that the lengths
+    of one size bucket share the solve's (slicing inside it made `keep`, a static int,
+    compile the whole solve again for every length); this one compiles in milliseconds."""
+    return tree[0] if keep == "single" else tree[:keep]
 
 
 def _solve_batch_all(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
@@ -272,30 +286,32 @@ def _solve_batch_all(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
     dtype = markers.dtype
     dof = 2.0 * out["nvis"].astype(dtype) - 6.0
     solved = out["usable"] & out["converged"] & ~out["behind"]
-    if sigma_px is None:
-        # Robust first pass (median of cost/dof, Wilson–Hilferty median of χ²_k/k), then the
-        # pooled estimate over frames that pass a χ² screen at that level.
-        ratio = jnp.where(solved & (dof > 0), out["cost"] / jnp.maximum(dof, 1.0), jnp.nan)
-        med_k = jnp.nanmedian(jnp.where(solved & (dof > 0), dof, jnp.nan))
-        wh = (1.0 - 2.0 / (9.0 * med_k)) ** 3
-        s2_0 = jnp.nanmedian(ratio) / wh
-        keep = solved & (dof > 0) & (out["cost"] <= s2_0 * chi2_quantile(dof))
-        total_dof = jnp.sum(jnp.where(keep, dof, 0.0))
-        s2 = jnp.sum(jnp.where(keep, out["cost"], 0.0)) / jnp.maximum(total_dof, 1.0)
-        s2 = jnp.where(total_dof > 0, s2, jnp.nan)
-        chi2_usable = total_dof >= 30.0
-    else:
-        s2 = sigma_px**2
-        chi2_usable = jnp.asarray(True)
-        s2_0 = s2
+    # `sigma_px` NaN: not given (estimated here), `max_rms_px` inf: no threshold. Both are
+    # arrays in one executable (None for either used to compile the whole solve again).
+    given = jnp.isfinite(sigma_px)
+    # Robust first pass (median of cost/dof, Wilson–Hilferty median of χ²_k/k), then the
+    # pooled estimate over frames that pass a χ² screen at that level. With `sigma_px` given
+    # it is computed on a gradient-free copy of the costs and not used (its backward pass
+    # then cannot bring a 0 · NaN from a batch with nothing to estimate from).
+    cost_est = jnp.where(given, jax.lax.stop_gradient(out["cost"]), out["cost"])
+    ratio = jnp.where(solved & (dof > 0), cost_est / jnp.maximum(dof, 1.0), jnp.nan)
+    med_k = jnp.nanmedian(jnp.where(solved & (dof > 0), dof, jnp.nan))
+    wh = (1.0 - 2.0 / (9.0 * med_k)) ** 3
+    s2_0 = jnp.nanmedian(ratio) / wh
+    keep = solved & (dof > 0) & (cost_est <= s2_0 * chi2_quantile(dof))
+    total_dof = jnp.sum(jnp.where(keep, dof, 0.0))
+    s2 = jnp.sum(jnp.where(keep, cost_est, 0.0)) / jnp.maximum(total_dof, 1.0)
+    s2 = jnp.where(total_dof > 0, s2, jnp.nan)
+    chi2_usable = given | (total_dof >= 30.0)
+    s2 = jnp.where(given, sigma_px**2, s2)
+    s2_0 = jnp.where(given, s2, s2_0)
 
     high = jnp.zeros_like(solved)
     high = high | (chi2_usable & (dof > 0) & (out["cost"] > s2 * chi2_quantile(dof)))
     # Too few residual dof for a calibrated χ² test (a short call): still flag frames a
     # hundred times beyond the robust (median) level, e.g. a random frame among a few good.
     high = high | (~chi2_usable & (dof > 0) & (out["cost"] > 100.0 * s2_0 * chi2_quantile(dof)))
-    if max_rms_px is not None:
-        high = high | (out["rms"] > max_rms_px)
+    high = high | (out["rms"] > max_rms_px)
     # Per candidate (T, 2): the actual cost rise over the solution and the one the covariance
     # predicts (its squared Mahalanobis distance), both in units of σ².
     rise = (out["alt_cost"] - out["cost"][:, None]) / s2
@@ -430,10 +446,21 @@ def solve_sequence(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
                                          jnp.tile(init.translation_mm[-1:], (pad, 1))]))
     if keep is None and size != num:
         keep = num
-    return _solve_batch(markers, pixels, visible, init, cam, as_arr(sigma_px),
-                        as_arr(max_rms_px), as_arr(ambiguity_threshold), solver, int(max_steps),
-                        int(gn_steps), keep,
+    return _solve_batch(markers, pixels, visible, init, cam,
+                        as_arr(jnp.nan if sigma_px is None else sigma_px),
+                        as_arr(jnp.inf if max_rms_px is None else max_rms_px),
+                        as_arr(ambiguity_threshold), solver, *_step_counts(solver, max_steps,
+                                                                           gn_steps), keep,
                         jnp.asarray(geometry.shape[::-1], pixels.dtype))
+
+
+def _step_counts(solver, max_steps, gn_steps):
+    """`max_steps, gn_steps` for `_solve_batch`: int32 arrays on the default path (one
+    executable for every value), Python ints where optimistix' solve needs them static."""
+    if solver is not None:
+        return int(max_steps), int(gn_steps)
+    return (jnp.asarray(min(int(max_steps), 2**31 - 1), jnp.int32),
+            jnp.asarray(int(gn_steps), jnp.int32))
 
 
 def _is_traced(*trees) -> bool:
@@ -442,10 +469,11 @@ def _is_traced(*trees) -> bool:
 
 
 def padded_length(num: int) -> int:
-    """The compile bucket of a sequence length: `num` itself up to 8, then the next of
-    `m · 2^e` with `m ∈ {4, 5, 6, 7}` (at most 25% padding)."""
+    """The compile bucket of a sequence length: 1, 2, 4 or 8 up to 8 (a short batch costs
+    its dispatch, not its frames), then the next of `m · 2^e` with `m ∈ {4, 5, 6, 7}` (at
+    most 25% padding)."""
     if num <= 8:
-        return num
+        return 1 << max(int(num) - 1, 0).bit_length()
     e = max(int(np.floor(np.log2(num))) - 2, 0)
     for m in (4, 5, 6, 7, 8):
         if m * 2**e >= num:
@@ -495,8 +523,18 @@ def initial_pose(body: RigidBody, pixels, geometry: XrayGeometry, mask=None,
     m = None if mask is None else jnp.reshape(jnp.asarray(mask), flat.shape[:-1])
     flat, visible, _ = check_inputs(body, flat, geometry, mask=m, init=None, sigma_px=None,
                                     max_steps=1, gn_steps=gn_steps, max_rms_px=None)
+    num = flat.shape[0]
+    pad = padded_length(num) - num
+    if pad:
+        # to the size bucket of `solve_sequence` (frames with no visible marker, dropped
+        # below): lengths of one bucket share an executable
+        flat = jnp.concatenate([flat, jnp.zeros((pad,) + flat.shape[1:], flat.dtype)])
+        visible = jnp.concatenate([visible, jnp.zeros((pad,) + visible.shape[1:], bool)])
     start = _initial_batch(body.markers_mm.astype(flat.dtype), flat, visible,
-                           Camera.from_geometry(geometry, flat.dtype), int(gn_steps))
+                           Camera.from_geometry(geometry, flat.dtype),
+                           jnp.asarray(int(gn_steps), jnp.int32))
+    if pad:
+        start = _take(start, num)
     return Pose(start.quaternion_wxyz.reshape(batch + (4,)),
                 start.translation_mm.reshape(batch + (3,)))
 

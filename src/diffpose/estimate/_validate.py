@@ -120,4 +120,7 @@ def check_inputs(body, pixels, geometry, *, mask, init, sigma_px, max_steps, gn_
     for value, name, lo in ((max_steps, "max_steps", 1), (gn_steps, "gn_steps", 0)):
         if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < lo:
             raise ValueError(f"{name} must be an integer >= {lo}; got {value!r}.")
+    if gn_steps > 2**28:
+        # the solve's loop counts its iterations (3 gn_steps + 3 before converging) in int32
+        raise ValueError(f"gn_steps must be at most 2**28; got {gn_steps!r}.")
     return px, visible, init
