@@ -504,6 +504,11 @@ def solve_pose(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None, in
                           sigma_px=sigma_px, _keep="single", **kwargs)
 
 
+# initial_pose's smallest batch: one frame (a click fit) and find_bodies' hypothesis chunks
+# share one executable (a 64-frame batch runs in well under a millisecond)
+_MIN_INITIAL_BATCH = 64
+
+
 def initial_pose(body: RigidBody, pixels, geometry: XrayGeometry, mask=None,
                  gn_steps: int = 3) -> Pose:
     """A global starting pose from the 2D points alone (no user input, any orientation).
@@ -524,10 +529,11 @@ def initial_pose(body: RigidBody, pixels, geometry: XrayGeometry, mask=None,
     flat, visible, _ = check_inputs(body, flat, geometry, mask=m, init=None, sigma_px=None,
                                     max_steps=1, gn_steps=gn_steps, max_rms_px=None)
     num = flat.shape[0]
-    pad = padded_length(num) - num
+    pad = max(padded_length(num), _MIN_INITIAL_BATCH) - num
     if pad:
-        # to the size bucket of `solve_sequence` (frames with no visible marker, dropped
-        # below): lengths of one bucket share an executable
+        # to the size buckets of `solve_sequence`, at least `_MIN_INITIAL_BATCH` frames
+        # (frames with no visible marker, dropped below): lengths of one bucket share an
+        # executable
         flat = jnp.concatenate([flat, jnp.zeros((pad,) + flat.shape[1:], flat.dtype)])
         visible = jnp.concatenate([visible, jnp.zeros((pad,) + visible.shape[1:], bool)])
     start = _initial_batch(body.markers_mm.astype(flat.dtype), flat, visible,
