@@ -37,18 +37,13 @@ def solve_from_starts(markers, axes, px, w, cam: Camera, hyps: Pose, gn_steps: i
     finite), best (B,), pose (B,), its Linearisation (B,), converging steps (B,), done (B,))`.
     """
     dtype = markers.dtype
-    # Python ints or int32 scalars (traced: the step counts are then values of one
-    # executable, not new compiles; they only move the loop's phase changes and its limit)
-    if isinstance(gn_steps, int) and isinstance(max_steps, int):
-        g = int(gn_steps)
-        first = 3 * g + 3  # the first converging iteration
-        # (the counter is int32: an "unlimited" max_steps near 2³¹ must not wrap the limit)
-        limit = min(first + int(max_steps), 2**31 - 1)
-    else:
-        g = jnp.asarray(gn_steps, jnp.int32)
-        first = 3 * g + 3
-        limit = first + jnp.minimum(jnp.asarray(max_steps, jnp.int32), 2**31 - 1 - first)
+    # int32 values (ints or traced scalars): the step counts only move the loop's phase
+    # changes and its limit, so each value is not a new compile
+    g = jnp.asarray(gn_steps, jnp.int32)
     load1, load2, load3 = g, 2 * g + 1, 3 * g + 2
+    first = 3 * g + 3  # the first converging iteration
+    # (the counter is int32: an "unlimited" max_steps near 2³¹ must not wrap the limit)
+    limit = first + jnp.minimum(jnp.asarray(max_steps, jnp.int32), 2**31 - 1 - first)
     dof = jnp.maximum(2.0 * jax.vmap(usum)(w) - 6.0, 1.0)
     lam0 = jnp.asarray(1e-6, dtype)
     cost_batch = jax.vmap(lambda p, x, v: linearise(p, markers, x, v, cam).cost())

@@ -255,18 +255,11 @@ def _solve_batch(markers, pixels, visible, init, cam, sigma_px, max_rms_px, ambi
                  solver, max_steps, gn_steps, keep=None, extent=None):
     """`keep`: None (all frames), an int `k` (the first `k`: drop padding) or "single"
     (frame 0 without its batch axis)."""
-    fit = _solve_batch_jit(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
+    fit = _solve_batch_all(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
                            ambiguity_threshold, solver, max_steps, gn_steps, extent)
     if keep is None:
         return fit
     return _take(fit, keep)
-
-
-@eqx.filter_jit
-def _solve_batch_jit(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
-                     ambiguity_threshold, solver, max_steps, gn_steps, extent=None):
-    return _solve_batch_all(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
-                            ambiguity_threshold, solver, max_steps, gn_steps, extent)
 
 
 @eqx.filter_jit
@@ -278,6 +271,7 @@ def _take(tree, keep):
     return tree[0] if keep == "single" else tree[:keep]
 
 
+@eqx.filter_jit
 def _solve_batch_all(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
                      ambiguity_threshold, solver, max_steps, gn_steps, extent=None):
     axes = body_axes(markers)
@@ -428,7 +422,8 @@ def solve_sequence(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
         # implicit adjoint differentiates the optimum
         solver = default_solver(pixels.dtype)
     cam = Camera.from_geometry(geometry, pixels.dtype)
-    # Numbers go in as arrays so that new values do not recompile (only None/not-None does).
+    # Numbers go in as arrays so that new values do not recompile (sigma_px and max_rms_px
+    # not given as NaN and inf, below).
     as_arr = lambda x: None if x is None else jnp.asarray(x, pixels.dtype)  # noqa: E731
     num = pixels.shape[0]
     size = padded_length(num)
@@ -437,8 +432,7 @@ def solve_sequence(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
         # the noise estimate and are dropped below; sequences of similar length then share
         # one compiled executable.
         pad = size - num
-        pixels = jnp.concatenate([pixels, jnp.zeros((pad,) + pixels.shape[1:], pixels.dtype)])
-        visible = jnp.concatenate([visible, jnp.zeros((pad,) + visible.shape[1:], bool)])
+        pixels, visible = _pad_frames(pixels, visible, pad)
         if init is not None and init.batch_shape:
             init = Pose(jnp.concatenate([init.quaternion_wxyz,
                                          jnp.tile(init.quaternion_wxyz[-1:], (pad, 1))]),
@@ -452,6 +446,12 @@ def solve_sequence(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
                         as_arr(ambiguity_threshold), solver, *_step_counts(solver, max_steps,
                                                                            gn_steps), keep,
                         jnp.asarray(geometry.shape[::-1], pixels.dtype))
+
+
+def _pad_frames(pixels, visible, pad: int):
+    """`pad` frames after the last with no visible marker (zeros for their pixels)."""
+    return (jnp.concatenate([pixels, jnp.zeros((pad,) + pixels.shape[1:], pixels.dtype)]),
+            jnp.concatenate([visible, jnp.zeros((pad,) + visible.shape[1:], bool)]))
 
 
 def _step_counts(solver, max_steps, gn_steps):
@@ -534,8 +534,7 @@ def initial_pose(body: RigidBody, pixels, geometry: XrayGeometry, mask=None,
         # to the size buckets of `solve_sequence`, at least `_MIN_INITIAL_BATCH` frames
         # (frames with no visible marker, dropped below): lengths of one bucket share an
         # executable
-        flat = jnp.concatenate([flat, jnp.zeros((pad,) + flat.shape[1:], flat.dtype)])
-        visible = jnp.concatenate([visible, jnp.zeros((pad,) + visible.shape[1:], bool)])
+        flat, visible = _pad_frames(flat, visible, pad)
     start = _initial_batch(body.markers_mm.astype(flat.dtype), flat, visible,
                            Camera.from_geometry(geometry, flat.dtype),
                            jnp.asarray(int(gn_steps), jnp.int32))
