@@ -14,6 +14,7 @@ the visible beads have a distance-preserving relabelling, so no image can identi
 (what `sigma_px` should be).
 
     python benchmarks/bench_find_bodies.py [--frames 100] [--seed 0] [--sigma 0.05]
+        [--no-size-evidence]
 """
 
 from __future__ import annotations
@@ -55,14 +56,17 @@ def main(argv=None):
     ap.add_argument("--sigma", type=float, default=SIGMA,
                     help=f"sigma_px passed to find_bodies (default {SIGMA}, the tests'; the "
                          f"frames' measured centroid error is printed)")
+    ap.add_argument("--no-size-evidence", action="store_true",
+                    help="score labellings by geometry alone (find_bodies(size_evidence=False))")
     args = ap.parse_args(argv)
+    opts = dict(sigma_px=args.sigma, size_evidence=not args.no_size_evidence)
     dp.enable_compilation_cache()
     print(f"{'scene':8s} {'bodies':>6s} {'correct':>8s} {'wrong+conf':>10s} {'unsure':>7s} "
           f"{'of which symmetric':>18s} {'median s':>9s} {'p90 s':>7s} {'detect s':>9s} "
           f"{'err px':>8s}")
     for kind in args.scenes.split(","):
         img, bodies, _ = make_scene(kind, 10**6 + args.seed)
-        dp.find_bodies(img, bodies, GEOMETRY, sigma_px=args.sigma)  # warm-up: compilation
+        dp.find_bodies(img, bodies, GEOMETRY, **opts)  # warm-up: compilation
         correct = wrong = total = inherent = 0
         times, det, errs = [], [], []
         failures = []
@@ -72,11 +76,11 @@ def main(argv=None):
             t0 = time.perf_counter()
             dp.detect_blobs(img, 0.5 * np.sqrt(1.1 * 2.0) / 0.2)
             det.append(time.perf_counter() - t0)
-            matches = dp.find_bodies(img, bodies, GEOMETRY, sigma_px=args.sigma)
+            matches = dp.find_bodies(img, bodies, GEOMETRY, **opts)
             # timed on a second call: a new shape bucket (blob count, hypotheses, family
             # size) compiles on its first call; a tracked trial's bodies keep theirs
             t0 = time.perf_counter()
-            dp.find_bodies(img, bodies, GEOMETRY, sigma_px=args.sigma)
+            dp.find_bodies(img, bodies, GEOMETRY, **opts)
             times.append(time.perf_counter() - t0)
             for m in matches:
                 c, w = check(m, truth)

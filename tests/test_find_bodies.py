@@ -220,6 +220,8 @@ def test_argument_errors():
         dp.find_bodies(image, {"x": np.zeros((4, 2))}, GEOMETRY)
     with pytest.raises(ValueError, match="blobs_px must have shape"):
         dp.find_bodies(image, bodies, GEOMETRY, blobs_px=np.zeros((4, 3)))
+    with pytest.raises(TypeError, match="size_evidence must be True or False"):
+        dp.find_bodies(image, bodies, GEOMETRY, size_evidence="yes")
 
 
 def test_distortion_model_is_applied():
@@ -246,13 +248,14 @@ def test_distortion_model_is_applied():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind,least", [("knee", 0.97), ("stylus", 0.6), ("three", 0.75)])
+@pytest.mark.parametrize("kind,least", [("knee", 0.97), ("stylus", 0.78), ("three", 0.95)])
 def test_monte_carlo_identification_rate(kind, least):
     """Seed-fixed: 20 frames of each scene: none wrong and confident, and at least the rate
-    measured (benchmarks/bench_find_bodies.py, 100 frames at sigma_px 0.05: knee 100%,
-    stylus + skull 74.5% with 10% inherently symmetric, 3 x 5 beads 87%) less ~2 standard
-    errors. A regression guard, not a proof of the issue's 99% target, which bodies left with
-    4 visible beads miss at this sigma_px (see docs/find_bodies.md)."""
+    measured (benchmarks/bench_find_bodies.py, 100 frames at sigma_px 0.05, with the bead-size
+    evidence: knee 100%, stylus + skull 88% with 9.5% inherently symmetric, 3 x 5 beads
+    99.3%) less ~2 standard errors (these 20 frames: 100%, 90%, 98.3%). A regression guard;
+    the stylus' near-symmetric square keeps that scene below the issue's 99% (see
+    docs/find_bodies.md)."""
     correct = wrong = total = 0
     for seed in range(20):
         image, bodies, truth = make_scene(kind, 1000 + seed)
@@ -263,6 +266,66 @@ def test_monte_carlo_identification_rate(kind, least):
             total += 1
     assert wrong == 0
     assert correct >= least * total, f"{correct}/{total}"
+
+
+def test_bead_sizes_resolve_rival_labellings_made_of_clutter():
+    """Three bodies of 5 beads, one hidden each: a 4-bead body is checked by only 2 geometric
+    degrees of freedom, and in this frame chance 4-tuples of clutter (beads of 0.4-0.8 mm)
+    fit body0's and body1's layouts within `min_margin`. Their blobs' attenuation does not
+    agree with four 1 mm beads at the hypothesised depths; the true beads' does."""
+    image, bodies, truth = make_scene("three", 18)
+    without = dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA, size_evidence=False)
+    assert [m.status for m in without[:2]] == [dp.MatchStatus.AMBIGUOUS] * 2
+    with_sizes = dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA)
+    for m in with_sizes:
+        assert check(m, truth)[0], m.message
+    for a, b in zip(without, with_sizes):
+        assert b.margin > a.margin
+
+
+@pytest.mark.skipif(not DATA.exists(), reason="../shared/data/xromm_pig_trial01 is absent")
+def test_real_video_bead_sizes_agree_within_each_body():
+    """On the real intensifier video the size values of the beads XMALab tracked agree within
+    each body (jaw, skull) to a spread of ~0.3 (measured median per frame: 0.26 camera 1, 0.34
+    camera 2; no calibration, so without the depth term), and most other blobs (food specks,
+    bone) lie beyond two such spreads of the jaw's level (measured 72-78%): the evidence
+    exists on real frames, not only in the simulator."""
+    cv2 = pytest.importorskip("cv2")
+    import csv
+
+    from diffpose.images._sizes import SizeEvidence, blob_attenuation
+
+    with open(DATA / "trial01_2dpts.csv") as fh:
+        rows = list(csv.reader(fh))
+    header, values = rows[0], np.array(rows[1:], dtype=float)
+    params = dp.DetectionParams(polarity="dark")
+    for cam in (1, 2):
+        cols = [k for k, h in enumerate(header) if f"_cam{cam}_" in h]
+        names = [header[k].rsplit("_cam", 1)[0] for k in cols[::2]]
+        groups = [[i for i, n in enumerate(names) if n.startswith("Skull") == skull]
+                  for skull in (False, True)]
+        cap = cv2.VideoCapture(str(next(DATA.glob(f"*cam{cam}_reduced.avi"))))
+        sds, apart = [], []
+        for f in range(25):
+            ok, frame = cap.read()
+            assert ok
+            grey = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+            blobs = dp.detect_blobs(grey, 2.5, params=params, max_blobs=200)
+            x = blob_attenuation(grey, blobs, 2.5, "dark")
+            pts = values[f, cols].reshape(-1, 2)
+            d = np.linalg.norm(pts[:, None] - blobs[None], axis=2)
+            d = np.where(np.isfinite(d), d, np.inf)
+            assign = np.where(d.min(axis=1) < 2.0, d.argmin(axis=1), -1)
+            evidence = SizeEvidence(x)
+            sds.append(evidence.calibrate([(assign[g], np.ones(len(g)), np.full(len(g), 0.5))
+                                           for g in groups]))
+            level = np.nanmedian(x[assign[groups[0]]])
+            others = np.delete(x, assign[assign >= 0])
+            others = others[np.isfinite(others)]
+            apart.append(np.mean(np.abs(others - level) > 2 * sds[-1]))
+        cap.release()
+        assert np.median(sds) < 0.45, f"camera {cam}: {np.median(sds):.3f}"
+        assert np.mean(apart) > 0.6, f"camera {cam}: {np.mean(apart):.2f}"
 
 
 @pytest.mark.skipif(not DATA.exists(), reason="../shared/data/xromm_pig_trial01 is absent")

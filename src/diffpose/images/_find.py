@@ -24,7 +24,9 @@ Hypothesise and verify (RANSAC-style, but exhaustive over a small family of bead
    body's beads" against "they are clutter": each matched bead adds
    `log(p / (2π σ² λ)) − r² / (2σ²)` (`σ` the calibrated centroid noise, `λ` the blob
    density of the frame, `p / (1 − p)` the odds of a bead being visible), so a bead is an
-   inlier when it adds evidence.
+   inlier when it adds evidence. The blobs' integrated attenuation must also agree with the
+   beads' sizes at the depths the pose gives them (`_sizes.py`): a chance 4-tuple of clutter
+   rarely holds four blobs of one bead size.
 4. **Assignment across bodies.** The body whose best hypothesis has the largest margin over
    its runner-up is decided first; its blobs are taken out of every other body's hypotheses
    and their margins recomputed before the next is decided (a blob goes to one body).
@@ -64,6 +66,7 @@ from ._hypotheses import (
     _rotations_to_z,
     _verify,
 )
+from ._sizes import SizeEvidence, blob_attenuation
 
 __all__ = ["BodyMatch", "MatchStatus", "find_bodies"]
 def _as_bodies(bodies) -> list[tuple[str, RigidBody]]:
@@ -182,7 +185,7 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
                 magnification=(1.1, 2.0), sigma_px: float = 0.3, max_hidden: int = 2,
                 min_margin: float = 9.0, visible_odds: float = 9.0, blobs_px=None,
                 min_contrast: float = 6.0, max_blobs: int = 200, mask=None,
-                max_hypotheses: int = 1024) -> list[BodyMatch]:
+                max_hypotheses: int = 1024, size_evidence: bool = True) -> list[BodyMatch]:
     """Identify the beads of every body in one radiograph, with no user input.
 
     Arguments:
@@ -214,6 +217,11 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
         min_contrast, max_blobs, mask: passed to `detect_blobs`.
         max_hypotheses: per body, at most this many verified hypotheses (the ones with the
             most scaled-orthographic inliers are kept).
+        size_evidence: score each labelling also by how well its blobs' integrated
+            attenuation agrees with the beads' sizes and depths (`r³ / z²`, one material per
+            body), at the spread measured in this frame (`_sizes.py`). Turn off for bodies
+            whose `radius_mm` is not known (an unordered bead list gets 0.5 mm for all:
+            equal sizes, which is what the term then assumes).
 
     Returns:
         One `BodyMatch` per body, in the order given. Never raises for data problems (no
@@ -252,6 +260,9 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
             or max_hypotheses < 64:
         raise ValueError(f"find_bodies: max_hypotheses must be an integer ≥ 64; got "
                          f"{max_hypotheses!r}.")
+    if not isinstance(size_evidence, (bool, np.bool_)):
+        raise TypeError(f"find_bodies: size_evidence must be True or False; got "
+                        f"{size_evidence!r}.")
     cam = _Cam(geometry)
     if radius_px is None:
         r_mm = np.concatenate([np.atleast_1d(np.asarray(b.radius_mm, np.float64))
@@ -274,6 +285,9 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
         distortion.undistort(blobs), np.float64)
     ok_blob = np.all(np.isfinite(ideal), axis=1)
     num = len(blobs)
+    polarity = (detection or DetectionParams()).polarity
+    sizes = SizeEvidence(blob_attenuation(img, blobs, radii[-1], polarity) if size_evidence
+                         else np.full(num, np.nan))
 
     def empty(name, body, status, message):
         n = body.markers_mm.shape[0]
@@ -385,6 +399,11 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
         q, t = _poses(body, blobs_pad, a2, geometry, 6)
         a2, _, sc = _verify(mk, q, t, blobs_pad, blob_ok, geometry, gate, sigma, gain)
         a2, sc = np.asarray(a2)[:len(top)], np.asarray(sc)[:len(top)]
+        # each bead's depth along the detector normal (its image scale f / z), for the size
+        # evidence
+        world = np.asarray(Pose(jnp.asarray(q[:len(top)]), jnp.asarray(t[:len(top)]))
+                           .apply(mk))
+        depth = (world - cam.source) @ cam.frame[2]
         sc = np.where(np.isfinite(sc) & (np.count_nonzero(a2 >= 0, 1) >= 4), sc, -np.inf)
         good = np.isfinite(sc)
         if not np.any(good):
@@ -392,11 +411,13 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
                               message=f"{name}: no hypothesis keeps 4 beads within "
                                       f"{gate:.2g} px of a blob after the perspective pose"))
             continue
-        a2, sc = a2[good], sc[good]
+        a2, sc, depth = a2[good], sc[good], depth[good]
         a2, first = np.unique(a2, axis=0, return_index=True)
-        sc = sc[first]
+        sc, depth = sc[first], depth[first]
         order = np.argsort(-sc, kind="stable")
-        cands.append(dict(status=None, assign=a2[order], score=sc[order], model=model))
+        cands.append(dict(status=None, assign=a2[order], score=sc[order], depth=depth[order],
+                          radius=np.broadcast_to(np.asarray(body.radius_mm, np.float64),
+                                                 (n,)), model=model))
 
     # 3. assignment across bodies, strongest first
     results: dict[int, BodyMatch] = {}
@@ -407,12 +428,18 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
             name, body = items[k]
             results[k] = empty(name, body, c["status"], c["message"])
 
+    # the spread of the size values: from each body's geometrically best labelling (nearly
+    # always its true beads), pooled over the bodies of this frame
+    sizes.calibrate([(c["assign"][0], c["depth"][0], c["radius"]) for c in cands
+                     if c["status"] is None])
+
     def rescore(c):
         a = c["assign"]
         lost = (a >= 0) & claimed[np.maximum(a, 0)]
         a = np.where(lost, -1, a)
         # the lost beads' share of the score (upper bound of what they added: the gain)
         s = c["score"] - gain * np.count_nonzero(lost, axis=1)
+        s = s + sizes(a, c["depth"], c["radius"])
         s = np.where(np.count_nonzero(a >= 0, axis=1) >= 4, s, -np.inf)
         return a, s
 
