@@ -12,6 +12,8 @@ the visible beads have a distance-preserving relabelling, so no image can identi
 (reported AMBIGUOUS).
 "err px": RMS per axis of the correct matches' blob centroids against the true projections
 (what `sigma_px` should be).
+`--bones 4 --jpeg 75`: the hard case of docs/find_bodies.md (beads over cortical capsules,
+8-bit JPEG frames).
 
     python benchmarks/bench_find_bodies.py [--frames 100] [--seed 0] [--sigma 0.05]
         [--no-size-evidence]
@@ -56,23 +58,41 @@ def main(argv=None):
     ap.add_argument("--sigma", type=float, default=SIGMA,
                     help=f"sigma_px passed to find_bodies (default {SIGMA}, the tests'; the "
                          f"frames' measured centroid error is printed)")
+    ap.add_argument("--bones", type=int, default=0,
+                    help="cortical capsules crossing each frame (beads over bone edges)")
+    ap.add_argument("--jpeg", type=int, default=0,
+                    help="scale each frame to 8 bits and JPEG-compress it at this quality")
+    ap.add_argument("--min-contrast", type=float, default=6.0,
+                    help="find_bodies' detection threshold (robust SDs)")
     ap.add_argument("--no-size-evidence", action="store_true",
                     help="score labellings by geometry alone (find_bodies(size_evidence=False))")
     args = ap.parse_args(argv)
-    opts = dict(sigma_px=args.sigma, size_evidence=not args.no_size_evidence)
+    opts = dict(sigma_px=args.sigma, size_evidence=not args.no_size_evidence,
+                min_contrast=args.min_contrast)
+
+    def scene(kind, seed):
+        img, bodies, truth = make_scene(kind, seed, bones=args.bones)
+        if args.jpeg:
+            import cv2
+
+            grey = np.clip(img / max(float(img.max()), 1.0) * 255.0, 0, 255).astype(np.uint8)
+            ok, buf = cv2.imencode(".jpg", grey, [cv2.IMWRITE_JPEG_QUALITY, args.jpeg])
+            img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+        return img, bodies, truth
+
     dp.enable_compilation_cache()
     print(f"{'scene':8s} {'bodies':>6s} {'correct':>8s} {'wrong+conf':>10s} {'unsure':>7s} "
           f"{'of which symmetric':>18s} {'median s':>9s} {'p90 s':>7s} {'detect s':>9s} "
           f"{'err px':>8s}")
     for kind in args.scenes.split(","):
-        img, bodies, _ = make_scene(kind, 10**6 + args.seed)
+        img, bodies, _ = scene(kind, 10**6 + args.seed)
         dp.find_bodies(img, bodies, GEOMETRY, **opts)  # warm-up: compilation
         correct = wrong = total = inherent = 0
         times, det, errs = [], [], []
         failures = []
         for k in range(args.frames):
             seed = args.seed * 100_000 + k
-            img, bodies, truth = make_scene(kind, seed)
+            img, bodies, truth = scene(kind, seed)
             t0 = time.perf_counter()
             dp.detect_blobs(img, 0.5 * np.sqrt(1.1 * 2.0) / 0.2)
             det.append(time.perf_counter() - t0)

@@ -34,10 +34,12 @@ def bodies_of(kind, rng):
     return out
 
 
-def make_scene(kind, seed, *, clutter=20, hide=(1, 2), bodies=None, geometry=GEOMETRY):
+def make_scene(kind, seed, *, clutter=20, hide=(1, 2), bodies=None, geometry=GEOMETRY,
+               bones=0):
     """Bodies at random orientations 700-800 mm from the source, 1-2 beads hidden per body
     (attenuation 0: not in the image) while ≥ 4 stay, `clutter` static beads of 0.4-0.8 mm
-    elsewhere; all bead images ≥ 12 px apart. Returns (image, bodies, truth)."""
+    elsewhere; all bead images ≥ 12 px apart; `bones` cortical capsules (8-16 mm, hollow)
+    crossing the field, over which beads may lie. Returns (image, bodies, truth)."""
     rng = np.random.default_rng(seed)
     bodies = bodies_of(kind, rng) if bodies is None else bodies
     rows, cols = geometry.shape
@@ -79,7 +81,19 @@ def make_scene(kind, seed, *, clutter=20, hide=(1, 2), bodies=None, geometry=GEO
     if clutter:
         items.append(sim.SceneBody("clutter", np.array(pts), rng.uniform(0.4, 0.8, clutter),
                                    dp.Pose(np.array([1.0, 0, 0, 0]), np.zeros(3))))
-    params = sim.ImagingParams(background="texture", exposure_s=0.0)
+    if bones:
+        caps = []
+        for _ in range(bones):
+            a = np.r_[rng.uniform(-70, 70, 2), rng.uniform(720, 780)]
+            d = rng.normal(size=3)
+            d[2] *= 0.2
+            d /= np.linalg.norm(d)
+            caps.append(sim.Capsule(tuple(a - 80 * d), tuple(a + 80 * d), rng.uniform(8, 16),
+                                    inner_radius_mm=rng.uniform(4, 7)))
+        items.append(sim.SceneBody("bones", np.array([[0.0, 0.0, 750.0]]), 0.1,
+                                   dp.Pose(np.array([1.0, 0, 0, 0]), np.zeros(3)),
+                                   mu_per_mm=0.0, anatomy=tuple(caps)))
+    params = sim.ImagingParams(background="anatomy" if bones else "texture", exposure_s=0.0)
     frames, _ = sim.render_frames(geometry, items, params, seed)
     return frames[0], bodies, truth
 
@@ -266,6 +280,15 @@ def test_monte_carlo_identification_rate(kind, least):
             total += 1
     assert wrong == 0
     assert correct >= least * total, f"{correct}/{total}"
+
+
+@pytest.mark.parametrize("kind,seed", [("knee", 0), ("three", 1)])
+def test_identifies_bodies_over_bone(kind, seed):
+    """Beads over four hollow cortical capsules (bone edges through the beads' background
+    rings, the size values' hardest case short of compression): every body found."""
+    image, bodies, truth = make_scene(kind, seed, bones=4)
+    for m in dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA):
+        assert check(m, truth)[0], m.message
 
 
 def test_bead_sizes_resolve_rival_labellings_made_of_clutter():
