@@ -309,10 +309,11 @@ def test_bead_sizes_resolve_rival_labellings_made_of_clutter():
 @pytest.mark.skipif(not DATA.exists(), reason="../shared/data/xromm_pig_trial01 is absent")
 def test_real_video_bead_sizes_agree_within_each_body():
     """On the real intensifier video the size values of the beads XMALab tracked agree within
-    each body (jaw, skull) to a spread of ~0.3 (measured median per frame: 0.26 camera 1, 0.34
-    camera 2; no calibration, so without the depth term), and most other blobs (food specks,
-    bone) lie beyond two such spreads of the jaw's level (measured 72-78%): the evidence
-    exists on real frames, not only in the simulator."""
+    each body (jaw, skull) to a spread of ~0.3 (measured median per frame over all 25 frames:
+    0.26 camera 1, 0.34 camera 2; no calibration, so without the depth term), and most other
+    blobs (food specks, bone) lie beyond two such spreads of the jaw's level (measured
+    72-78%): the evidence exists on real frames, not only in the simulator. Every third
+    frame is checked."""
     cv2 = pytest.importorskip("cv2")
     import csv
 
@@ -332,6 +333,8 @@ def test_real_video_bead_sizes_agree_within_each_body():
         for f in range(25):
             ok, frame = cap.read()
             assert ok
+            if f % 3:  # every third frame (9 of 25) keeps the test short
+                continue
             grey = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
             blobs = dp.detect_blobs(grey, 2.5, params=params, max_blobs=200)
             x = blob_attenuation(grey, blobs, 2.5, "dark")

@@ -53,6 +53,7 @@ import numpy as np
 
 from ..estimate import Status, solve_pose
 from ..geometry import Pose, RigidBody, XrayGeometry, pixel_distortion
+from ..geometry.so3 import rotation_entries
 from ._detect import DetectionParams, detect_blobs
 from ._find_result import BodyMatch, MatchStatus
 from ._hypotheses import (
@@ -401,8 +402,10 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
         a2, sc = np.asarray(a2)[:len(top)], np.asarray(sc)[:len(top)]
         # each bead's depth along the detector normal (its image scale f / z), for the size
         # evidence
-        world = np.asarray(Pose(jnp.asarray(q[:len(top)]), jnp.asarray(t[:len(top)]))
-                           .apply(mk))
+        # (NumPy: eager JAX ops would compile for every hypothesis count)
+        qn = q[:len(top)] / np.linalg.norm(q[:len(top)], axis=1, keepdims=True)
+        rot = np.array(rotation_entries(tuple(qn[:, k] for k in range(4))))  # (3, 3, H)
+        world = np.einsum("ijh,nj->hni", rot, np.asarray(model.markers)) + t[:len(top), None]
         depth = (world - cam.source) @ cam.frame[2]
         sc = np.where(np.isfinite(sc) & (np.count_nonzero(a2 >= 0, 1) >= 4), sc, -np.inf)
         good = np.isfinite(sc)
