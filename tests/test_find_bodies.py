@@ -306,6 +306,31 @@ def test_bead_sizes_resolve_rival_labellings_made_of_clutter():
         assert b.margin > a.margin
 
 
+def _real_video(cam):
+    """The example video's camera `cam`: `(marker names, frames)`, the frames an iterator of
+    `(index, grey image, XMALab points (n, 2), NaN where untracked)`."""
+    cv2 = pytest.importorskip("cv2")
+    import csv
+
+    with open(DATA / "trial01_2dpts.csv") as fh:
+        rows = list(csv.reader(fh))
+    header, values = rows[0], np.array(rows[1:], dtype=float)
+    cols = [k for k, h in enumerate(header) if f"_cam{cam}_" in h]
+    names = [header[k].rsplit("_cam", 1)[0] for k in cols[::2]]
+
+    def frames():
+        cap = cv2.VideoCapture(str(next(DATA.glob(f"*cam{cam}_reduced.avi"))))
+        try:
+            for f in range(len(values)):
+                ok, frame = cap.read()
+                assert ok
+                yield f, cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), values[f, cols].reshape(-1, 2)
+        finally:
+            cap.release()
+
+    return names, frames()
+
+
 @pytest.mark.skipif(not DATA.exists(), reason="../shared/data/xromm_pig_trial01 is absent")
 def test_real_video_bead_sizes_agree_within_each_body():
     """On the real intensifier video the size values of the beads XMALab tracked agree within
@@ -314,31 +339,19 @@ def test_real_video_bead_sizes_agree_within_each_body():
     blobs (food specks, bone) lie beyond two such spreads of the jaw's level (measured
     72-78%): the evidence exists on real frames, not only in the simulator. Every third
     frame is checked."""
-    cv2 = pytest.importorskip("cv2")
-    import csv
-
     from diffpose.images._sizes import SizeEvidence, blob_attenuation
 
-    with open(DATA / "trial01_2dpts.csv") as fh:
-        rows = list(csv.reader(fh))
-    header, values = rows[0], np.array(rows[1:], dtype=float)
     params = dp.DetectionParams(polarity="dark")
     for cam in (1, 2):
-        cols = [k for k, h in enumerate(header) if f"_cam{cam}_" in h]
-        names = [header[k].rsplit("_cam", 1)[0] for k in cols[::2]]
+        names, frames = _real_video(cam)
         groups = [[i for i, n in enumerate(names) if n.startswith("Skull") == skull]
                   for skull in (False, True)]
-        cap = cv2.VideoCapture(str(next(DATA.glob(f"*cam{cam}_reduced.avi"))))
         sds, apart = [], []
-        for f in range(25):
-            ok, frame = cap.read()
-            assert ok
+        for f, grey, pts in frames:
             if f % 3:  # every third frame (9 of 25) keeps the test short
                 continue
-            grey = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
             blobs = dp.detect_blobs(grey, 2.5, params=params, max_blobs=200)
             x = blob_attenuation(grey, blobs, 2.5, "dark")
-            pts = values[f, cols].reshape(-1, 2)
             d = np.linalg.norm(pts[:, None] - blobs[None], axis=2)
             d = np.where(np.isfinite(d), d, np.inf)
             assign = np.where(d.min(axis=1) < 2.0, d.argmin(axis=1), -1)
@@ -349,7 +362,6 @@ def test_real_video_bead_sizes_agree_within_each_body():
             others = np.delete(x, assign[assign >= 0])
             others = others[np.isfinite(others)]
             apart.append(np.mean(np.abs(others - level) > 2 * sds[-1]))
-        cap.release()
         assert np.median(sds) < 0.45, f"camera {cam}: {np.median(sds):.3f}"
         assert np.mean(apart) > 0.6, f"camera {cam}: {np.mean(apart):.2f}"
 
@@ -366,28 +378,16 @@ def test_real_video_blobs_match_xmalab_points():
     saturated soft tissue, where the filter response is exactly 0: counted in the noise
     estimate it made the MAD 0 and the threshold too high for the faintest beads (4 of 250 in
     camera 1, 1 in camera 2 were missed)."""
-    cv2 = pytest.importorskip("cv2")
-    import csv
-
-    with open(DATA / "trial01_2dpts.csv") as fh:
-        rows = list(csv.reader(fh))
-    header, values = rows[0], np.array(rows[1:], dtype=float)
     params = dp.DetectionParams(polarity="dark")
     for cam in (1, 2):
         found = total = 0
-        cols = [k for k, h in enumerate(header) if f"_cam{cam}_" in h]
-        cap = cv2.VideoCapture(str(next(DATA.glob(f"*cam{cam}_reduced.avi"))))
-        for f in range(25):
-            ok, frame = cap.read()
-            assert ok
-            grey = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+        _, frames = _real_video(cam)
+        for _, grey, pts in frames:
             blobs = dp.detect_blobs(grey, 2.5, params=params, max_blobs=200)
-            pts = values[f, cols].reshape(-1, 2)
             pts = pts[np.all(np.isfinite(pts), axis=1)]
             d = np.linalg.norm(pts[:, None] - blobs[None], axis=2).min(axis=1)
             found += int(np.count_nonzero(d < 2.0))
             total += len(pts)
-        cap.release()
         assert total == 250
         # measured: 250 of 250 in both cameras (98.4% and 99.6% before the fix)
         assert found / total >= 0.99, f"camera {cam}: {found}/{total}"

@@ -401,8 +401,7 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
         a2, _, sc = _verify(mk, q, t, blobs_pad, blob_ok, geometry, gate, sigma, gain)
         a2, sc = np.asarray(a2)[:len(top)], np.asarray(sc)[:len(top)]
         # each bead's depth along the detector normal (its image scale f / z), for the size
-        # evidence
-        # (NumPy: eager JAX ops would compile for every hypothesis count)
+        # evidence; in NumPy (eager JAX ops would compile for every hypothesis count)
         qn = q[:len(top)] / np.linalg.norm(q[:len(top)], axis=1, keepdims=True)
         rot = np.array(rotation_entries(tuple(qn[:, k] for k in range(4))))  # (3, 3, H)
         world = np.einsum("ijh,nj->hni", rot, np.asarray(model.markers)) + t[:len(top), None]
