@@ -35,11 +35,12 @@ def bodies_of(kind, rng):
 
 
 def make_scene(kind, seed, *, clutter=20, hide=(1, 2), bodies=None, geometry=GEOMETRY,
-               bones=0):
+               bones=0, faint=None):
     """Bodies at random orientations 700-800 mm from the source, 1-2 beads hidden per body
     (attenuation 0: not in the image) while ≥ 4 stay, `clutter` static beads of 0.4-0.8 mm
     elsewhere; all bead images ≥ 12 px apart; `bones` cortical capsules (8-16 mm, hollow)
-    crossing the field, over which beads may lie. Returns (image, bodies, truth)."""
+    crossing the field, over which beads may lie; `faint=(body, bead, factor)`: that bead's
+    attenuation times `factor`. Returns (image, bodies, truth)."""
     rng = np.random.default_rng(seed)
     bodies = bodies_of(kind, rng) if bodies is None else bodies
     rows, cols = geometry.shape
@@ -65,6 +66,8 @@ def make_scene(kind, seed, *, clutter=20, hide=(1, 2), bodies=None, geometry=GEO
         hidden = rng.choice(n, k, replace=False)
         mu = np.full(n, sim.MU_PER_MM["tantalum"])
         mu[hidden] = 0.0
+        if faint is not None and faint[0] == len(items):
+            mu[faint[1]] *= faint[2]
         items.append(sim.SceneBody.of(b, pose, mu_per_mm=mu))
         visible = np.ones(n, bool)
         visible[hidden] = False
@@ -304,6 +307,67 @@ def test_bead_sizes_resolve_rival_labellings_made_of_clutter():
         assert check(m, truth)[0], m.message
     for a, b in zip(without, with_sizes):
         assert b.margin > a.margin
+
+
+def _jpeg(image, quality=75):
+    """The frame scaled to 8 bits and JPEG-compressed (as the benchmark's --jpeg)."""
+    cv2 = pytest.importorskip("cv2")
+    f8 = np.clip(image.astype(np.float64) / image.max() * 255, 0, 255).astype(np.uint8)
+    return cv2.imdecode(cv2.imencode(".jpg", f8, [cv2.IMWRITE_JPEG_QUALITY, quality])[1], 0)
+
+
+def test_compressed_frame_over_bone_strongest_blobs_first():
+    """8-bit JPEG (quality 75) over four bones: ~50 block artefacts pass the detection
+    threshold at 6-16 robust SDs against the beads' 150-500. Among all blobs, chance
+    4-tuples with artefacts rival the true labellings (measured: 3 x 5 beads identified in
+    10% of such frames); `find_bodies` first identifies among the blobs of at least a tenth
+    of the strongest beads' contrast (measured 100%). The same blobs passed as `blobs_px`
+    (no contrasts: one pass over all) leave bodies unidentified in this frame."""
+    image, bodies, truth = make_scene("three", 3, bones=4)
+    image = _jpeg(image)
+    matches = dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA)
+    for m in matches:
+        assert check(m, truth)[0], m.message
+    blobs = matches[0].blobs_px
+    assert len(blobs) > 15 + 20 + 30  # the artefacts are there
+    flat = dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA, blobs_px=blobs)
+    assert not all(check(m, truth)[0] for m in flat)
+    assert not any(check(m, truth)[1] for m in flat)  # unsure, never wrong
+
+
+def test_a_faint_bead_of_a_found_body_is_completed():
+    """One bead at 3% of the others' attenuation (contrast 19 robust SDs against ~300) is
+    below the strong-blob cut: the body is identified on its four strong beads, then the
+    faint one is matched to its blob (within the likelihood gate of its projection) and the
+    pose refined on all five."""
+    image, bodies, truth = make_scene("three", 2, hide=(0, 0), faint=(0, 1, 0.03))
+    px = truth["body0"][1]
+    matches = dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA)
+    blobs = matches[0].blobs_px
+    assert np.min(np.linalg.norm(blobs - px[1], axis=1)) < 0.5  # the faint bead is detected
+    for m in matches:
+        assert check(m, truth)[0], m.message
+        assert m.num_inliers == 5, m.message
+    assert np.linalg.norm(matches[0].pixels[1] - px[1]) < 0.5
+
+
+def test_a_rival_that_takes_another_bodys_beads_pays_for_them():
+    """The margin is a ratio of whole-scene likelihoods. In the strong blobs of this
+    compressed frame body0's runner-up labelling takes two of body1's beads and body1's
+    takes one of body0's: per body both margins were ~2 (each body AMBIGUOUS, each waiting
+    for the other to be decided first). A rival that takes another body's beads costs that
+    body's evidence, and both are found."""
+    from diffpose.images._find import _detect_at_radii, _strong_blobs
+
+    image, bodies, truth = make_scene("three", 7, bones=4)
+    image = _jpeg(image)
+    blobs, contrast = _detect_at_radii(image, [0.5 * np.sqrt(1.1 * 2.0) / 0.2], min_contrast=6.0,
+                                       max_blobs=200)
+    strong = _strong_blobs(contrast, 15)
+    assert strong is not None
+    for m in dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA, blobs_px=blobs[strong]):
+        assert check(m, truth)[0], m.message
+        assert m.margin > 9.0
 
 
 def _real_video(cam):

@@ -555,6 +555,13 @@ def detect_blobs(image, radius_px: float, *, params: DetectionParams | None = No
     Returns:
         `(k, 2)` blob centroids `(u, v)`, strongest response first.
     """
+    return _detect_scored(image, radius_px, params=params, min_contrast=min_contrast,
+                          max_blobs=max_blobs, mask=mask)[0]
+
+
+def _detect_scored(image, radius_px, *, params=None, min_contrast=6.0, max_blobs=200,
+                   mask=None):
+    """`detect_blobs`, and each blob's peak LoG response in robust SDs above the median."""
     params = DetectionParams() if params is None else params
     img = _as_image(image)
     radius = float(_radii(radius_px, 1, img.shape)[0])
@@ -577,7 +584,7 @@ def detect_blobs(image, radius_px: float, *, params: DetectionParams | None = No
         inner = None
     sample = resp[::4, ::4] if inner is None else resp[inner][::16]
     if sample.size == 0:
-        return np.zeros((0, 2))
+        return np.zeros((0, 2)), np.zeros(0)
     # A response of exactly 0 is an image flat over the whole kernel: the blank area outside an
     # intensifier's circular field (half of the real XROMM frames) or a saturated one. It says
     # nothing about the noise; counted, it drove the MAD to 0 and the SD (inflated by the
@@ -596,7 +603,7 @@ def detect_blobs(image, radius_px: float, *, params: DetectionParams | None = No
         peaks &= inner
     vv, uu = np.nonzero(peaks)
     if uu.size == 0:
-        return np.zeros((0, 2))
+        return np.zeros((0, 2)), np.zeros(0)
     # strongest first; drop peaks within 2 radii of a stronger one, then measure all at once
     order = np.argsort(-resp[vv, uu], kind="stable")
     pts = np.stack([uu[order], vv[order]], axis=1).astype(np.float64)
@@ -614,22 +621,25 @@ def detect_blobs(image, radius_px: float, *, params: DetectionParams | None = No
         if len(keep) >= 4 * max_blobs:
             break
     pts = pts[keep]
+    contrast = (resp[pts[:, 1].astype(int), pts[:, 0].astype(int)] - med) / mad
     win = max(2 * int(math.ceil(2.5 * radius + params.log_sigma_px)) + 1, 9)
     owner, uv, _, _, _, _ = _candidates(img, sign, pts, np.full(len(pts), radius), params,
                                         window_px=win, second=False)
     if owner.size == 0:
-        return np.zeros((0, 2))
+        return np.zeros((0, 2)), np.zeros(0)
     # per peak, its candidate nearest the peak; then drop duplicates (strongest peak first)
     d = np.hypot(uv[:, 0] - pts[owner, 0], uv[:, 1] - pts[owner, 1])
     best = {}
     for q in np.lexsort((d, owner)):
         best.setdefault(int(owner[q]), q)
     found: list[tuple[float, float]] = []
+    strength: list[float] = []
     for peak in sorted(best):
         u, v = uv[best[peak]]
         if any((u - a) ** 2 + (v - b) ** 2 < radius * radius for a, b in found):
             continue
         found.append((float(u), float(v)))
+        strength.append(float(contrast[peak]))
         if len(found) >= max_blobs:
             break
     uv = np.asarray(found, dtype=np.float64).reshape(-1, 2)
@@ -641,4 +651,4 @@ def detect_blobs(image, radius_px: float, *, params: DetectionParams | None = No
         uv = _fit_centroids(img, sign, uv, np.full(len(uv), radius),
                             median_px=params.median_px, split=params.method == "tophat")
 
-    return uv
+    return uv, np.asarray(strength, np.float64)

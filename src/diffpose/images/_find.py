@@ -30,14 +30,20 @@ Hypothesise and verify (RANSAC-style, but exhaustive over a small family of bead
 4. **Assignment across bodies.** The body whose best hypothesis has the largest margin over
    its runner-up is decided first; its blobs are taken out of every other body's hypotheses
    and their margins recomputed before the next is decided (a blob goes to one body).
-5. **Confidence.** `margin` is the score of the best hypothesis minus that of the best
-   *conflicting* one (another blob for some bead, or the "not in the image" null score 0): a
-   log-likelihood ratio; `confidence = 1 / (1 + e^{-margin})`. A body whose runner-up is
-   within `min_margin` (near-symmetric bead layouts, a mirror pose that fits as well) is
-   reported `AMBIGUOUS` with no pixels rather than guessed.
+5. **Confidence.** `margin` is a log-likelihood ratio of scene explanations: the body's best
+   hypothesis, the other undecided bodies then explained as well as each can be, against
+   its best *conflicting* one (another blob for some bead) or "not in the image" (score 0),
+   the others again explained as well as they then can be: a rival that takes another
+   body's beads pays for that body's evidence. `confidence = 1 / (1 + e^{-margin})`. A body
+   whose runner-up is within `min_margin` (near-symmetric bead layouts, a mirror pose that
+   fits as well) is reported `AMBIGUOUS` with no pixels rather than guessed.
 6. **Refinement.** `solve_pose` on all inliers at the calibrated noise; its χ² test and
    mirror check must pass too (a failed χ² test drops the worst bead and solves again, up
    to twice, while 5 beads remain).
+7. **Strongest blobs first.** Where the frame holds blobs far fainter than its strongest
+   (compression blocks, noise over bone), 2-6 run on the strong blobs first; a body found
+   there takes its faint beads from the rest, and only the bodies not found are searched
+   among all blobs (`_strong_blobs`).
 
 Conventions: pixels `(u, v)` = (column, row), the centre of the top-left pixel is `(0, 0)`;
 mm; poses world-from-body.
@@ -45,6 +51,7 @@ mm; poses world-from-body.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 
@@ -54,7 +61,7 @@ import numpy as np
 from ..estimate import Status, solve_pose
 from ..geometry import Pose, RigidBody, XrayGeometry, pixel_distortion
 from ..geometry.so3 import rotation_entries
-from ._detect import DetectionParams, detect_blobs
+from ._detect import DetectionParams, _detect_scored
 from ._find_result import BodyMatch, MatchStatus
 from ._hypotheses import (
     _body_hypotheses,
@@ -144,23 +151,26 @@ def _radius_groups(radii, ratio=1.3):
 
 
 def _detect_at_radii(img, radii, **kw):
-    """`detect_blobs` at each radius, merged. Bodies with beads of different sizes (a stylus'
-    1.6 mm balls and 1 mm tantalum beads) are each detected at their own scale: a bead much
-    larger than `radius_px` has its centroid biased by the refinement's background ring
-    lying on the bead. A blob of a smaller scale within the larger radius of a larger-scale
-    blob is the same bead and dropped, unless two or more of them fall there (two small beads
-    that the larger scale merged: then the merged blob is dropped instead)."""
-    kept = detect_blobs(img, radii[-1], **kw)
+    """`detect_blobs` at each radius, merged, with each blob's contrast (its peak LoG response
+    in robust SDs). Bodies with beads of different sizes (a stylus' 1.6 mm balls and 1 mm
+    tantalum beads) are each detected at their own scale: a bead much larger than
+    `radius_px` has its centroid biased by the refinement's background ring lying on the
+    bead. A blob of a smaller scale within the larger radius of a larger-scale blob is the
+    same bead and dropped, unless two or more of them fall there (two small beads that the
+    larger scale merged: then the merged blob is dropped instead)."""
+    kept, kc = _detect_scored(img, radii[-1], **kw)
     for r in reversed(radii[:-1]):
-        small = detect_blobs(img, r, **kw)
+        small, sc = _detect_scored(img, r, **kw)
         if not len(kept) or not len(small):
-            kept = kept if len(kept) else small
+            kept, kc = (kept, kc) if len(kept) else (small, sc)
             continue
         near = np.linalg.norm(small[:, None] - kept[None], axis=2) < radii[-1]
         merged = np.count_nonzero(near, axis=0) >= 2
         keep_small = ~np.any(near[:, ~merged], axis=1)
         kept = np.concatenate([kept[~merged], small[keep_small]])
-    return kept[:kw["max_blobs"]] if "max_blobs" in kw else kept
+        kc = np.concatenate([kc[~merged], sc[keep_small]])
+    limit = kw.get("max_blobs", len(kept))
+    return kept[:limit], kc[:limit]
 
 
 def _conflicts(best, others):
@@ -274,41 +284,129 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
 
     # 1. blobs
     if blobs_px is None:
-        blobs = _detect_at_radii(img, radii, params=detection, min_contrast=min_contrast,
-                                 max_blobs=max_blobs, mask=mask)
+        blobs, contrast = _detect_at_radii(img, radii, params=detection,
+                                           min_contrast=min_contrast, max_blobs=max_blobs,
+                                           mask=mask)
     else:
         blobs = np.array(blobs_px, dtype=np.float64)
         if blobs.ndim != 2 or blobs.shape[1] != 2:
             raise ValueError(f"find_bodies: blobs_px must have shape (k, 2); got {blobs.shape}.")
         blobs = blobs[np.all(np.isfinite(blobs), axis=1)]
+        contrast = None
     blobs = np.asarray(blobs, np.float64).reshape(-1, 2)
     ideal = blobs if distortion is None or not len(blobs) else np.asarray(
         distortion.undistort(blobs), np.float64)
-    ok_blob = np.all(np.isfinite(ideal), axis=1)
     num = len(blobs)
     polarity = (detection or DetectionParams()).polarity
-    sizes = SizeEvidence(blob_attenuation(img, blobs, radii[-1], polarity) if size_evidence
-                         else np.full(num, np.nan))
-
-    def empty(name, body, status, message):
-        n = body.markers_mm.shape[0]
-        return BodyMatch(name, _nan_pose(), np.full((n, 2), np.nan), np.full(n, -1), 0,
-                         math.nan, 0.0, 0.0, False, status, message, None, blobs)
-
+    att = (blob_attenuation(img, blobs, radii[-1], polarity) if size_evidence
+           else np.full(num, np.nan))
     if num == 0:
-        return [empty(nm, b, MatchStatus.NO_BLOBS, f"{nm}: no blobs detected in the image "
-                      f"(check polarity {(detection or DetectionParams()).polarity!r}, "
-                      f"radius_px {', '.join(f'{r:.3g}' for r in radii)} and "
-                      f"min_contrast)") for nm, b in items]
-
-    # 2. hypotheses per body
+        return [_empty(nm, b, blobs, MatchStatus.NO_BLOBS, f"{nm}: no blobs detected in the "
+                       f"image (check polarity {polarity!r}, radius_px "
+                       f"{', '.join(f'{r:.3g}' for r in radii)} and min_contrast)")
+                for nm, b in items]
     s_lo, s_hi = m_lo / float(np.max(cam.spacing)), m_hi / float(np.min(cam.spacing))
-    area = float(img.shape[0] * img.shape[1])
-    density = max(num, 4) / area
+    run = dict(cam=cam, geometry=geometry, shape=img.shape, scale=(s_lo, s_hi),
+               magnification=(m_lo, m_hi), sigma=sigma, odds=odds, max_hidden=max_hidden,
+               max_hypotheses=max_hypotheses, min_margin=min_margin)
+
+    # strongest blobs first: where the frame also holds many blobs far fainter than its
+    # strongest ones (compression blocks, noise over bone: chance 4-tuples among them make
+    # rivals of the true labelling), the bodies are first identified among the strong blobs
+    # alone; what is found there confidently is completed with the faint blobs (a faint bead
+    # of a found body) and claimed, and only the rest is searched among all blobs
+    strong = _strong_blobs(contrast, sum(len(b.markers_mm) for _, b in items))
+    results: dict[int, BodyMatch] = {}
+    claimed = np.zeros(num, bool)
+    if strong is not None:
+        sub = np.flatnonzero(strong)
+        first = _identify(list(enumerate(items)), blobs[sub], ideal[sub], att[sub],
+                          np.zeros(len(sub), bool), **run)
+        order = sorted(first, key=lambda k: -first[k].margin)
+        for k in order:
+            if first[k].found:
+                results[k] = _complete(items[k][1], first[k], sub, blobs, ideal, claimed, **run)
+                claimed[results[k].blob_index[results[k].blob_index >= 0]] = True
+    rest = [(k, it) for k, it in enumerate(items) if k not in results]
+    if rest:
+        results.update(_identify(rest, blobs, ideal, att, claimed, **run))
+    return [results[k] for k in range(len(items))]
+
+
+def _strong_blobs(contrast, num_beads, ratio=0.1):
+    """The blobs of at least `ratio` times the typical contrast of the strongest `num_beads`
+    blobs (as many as the bodies have beads), or None when that leaves out none (the usual
+    frame) or leaves fewer than 4. Measured: beads of simulated frames 150-500 robust SDs,
+    8-bit JPEG block artefacts over bone 6-16; the real intensifier video's beads 8-25
+    among blobs of 6-18 (no faint population: the rule leaves it alone)."""
+    if contrast is None or len(contrast) < 5:
+        return None
+    top = np.sort(contrast)[::-1][:max(num_beads, 4)]
+    strong = contrast >= ratio * float(np.median(top))
+    return strong if 4 <= np.count_nonzero(strong) < len(contrast) else None
+
+
+def _empty(name, body, blobs, status, message):
+    n = body.markers_mm.shape[0]
+    return BodyMatch(name, _nan_pose(), np.full((n, 2), np.nan), np.full(n, -1), 0,
+                     math.nan, 0.0, 0.0, False, status, message, None, blobs)
+
+
+def _gain(num, shape, sigma, odds):
+    """Per-bead evidence of a matched blob (log odds against clutter of density
+    `num / area`) and the likelihood gate it implies."""
+    density = max(num, 4) / float(shape[0] * shape[1])
     gain = math.log(odds / (2.0 * math.pi * sigma ** 2 * density))
     if gain <= 0:
         gain = 1.0
-    gate = sigma * math.sqrt(2.0 * gain)
+    return gain, sigma * math.sqrt(2.0 * gain)
+
+
+def _complete(body, match, sub, blobs, ideal, claimed, *, cam, geometry, sigma, min_margin,
+              shape, odds, **_):
+    """A body found among the strong blobs `sub`, in terms of all blobs: each bead left
+    unmatched takes the nearest unclaimed blob within the likelihood gate of its projection
+    (a faint bead of the body), then the pose is refined again (`_finish`); the strong-blob
+    labelling is kept when the completed one does not pass."""
+    assign = np.where(match.blob_index >= 0, sub[np.maximum(match.blob_index, 0)], -1)
+    _, gate = _gain(len(blobs), shape, sigma, odds)
+    q = np.asarray(match.pose.quaternion_wxyz, np.float64)
+    rot = np.array(rotation_entries(tuple(q / np.linalg.norm(q))))
+    pred = cam.project(np.asarray(body.markers_mm, np.float64) @ rot.T
+                       + np.asarray(match.pose.translation_mm, np.float64))
+    free = ~claimed
+    free[assign[assign >= 0]] = False
+    added = False
+    for i in np.flatnonzero(assign < 0):
+        if not np.all(np.isfinite(pred[i])) or not np.any(free):
+            continue
+        d = np.linalg.norm(ideal - pred[i], axis=1)
+        d = np.where(free & np.isfinite(d), d, np.inf)
+        j = int(np.argmin(d))
+        if d[j] < gate:
+            assign[i], free[j], added = j, False, True
+    if added:
+        done = _finish(match.name, body, assign, match.margin, blobs, ideal, geometry, sigma,
+                       gate, min_margin)
+        if done.found:
+            return done
+    pixels = np.where((assign >= 0)[:, None], blobs[np.maximum(assign, 0)], np.nan)
+    return dataclasses.replace(match, blob_index=assign, pixels=pixels, blobs_px=blobs)
+
+
+def _identify(items, blobs, ideal, att, claimed, *, cam, geometry, shape, scale,
+              magnification, sigma, odds, max_hidden, max_hypotheses, min_margin):
+    """Steps 2-6 for the bodies `items` (`(index, (name, body))`) among `blobs` (`ideal`:
+    undistorted; `att`: their size values; `claimed`: blobs already taken by other bodies).
+    Returns `{index: BodyMatch}`."""
+    ok_blob = np.all(np.isfinite(ideal), axis=1)
+    num = len(blobs)
+    s_lo, s_hi = scale
+    m_lo, m_hi = magnification
+    sizes = SizeEvidence(att)
+    gain, gate = _gain(num, shape, sigma, odds)
+
+    # 2. hypotheses per body
     rays = cam.rays(np.where(ok_blob[:, None], ideal, cam.pp))
     rot = _rotations_to_z(rays)  # (m,3,3): Q_a
     w = np.einsum("aij,xj->axi", rot, rays)
@@ -326,12 +424,12 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
     blob_ok[:num] = ok_blob
     rot_pad = np.broadcast_to(np.eye(3), (mpad, 3, 3)).copy()
     rot_pad[:num] = rot
-    owner, origin = _owner_map(ideal, ok_blob, img.shape)
+    owner, origin = _owner_map(ideal, ok_blob, shape)
     image = (jnp.asarray(rot_pad), jnp.asarray(blobs_pad), jnp.asarray(cam.pp),
              jnp.asarray(cam.f * np.ones(2)), jnp.asarray(owner), jnp.asarray(origin))
 
     cands = []  # per body: dict with hypotheses
-    for name, body in items:
+    for _, (name, body) in items:
         model = _body_model(name, body, max_hidden)
         n = len(model.markers)
         if num < 4:
@@ -423,21 +521,21 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
 
     # 3. assignment across bodies, strongest first
     results: dict[int, BodyMatch] = {}
-    claimed = np.zeros(num, bool)
+    claimed = np.array(claimed, bool)
     pending = [k for k, c in enumerate(cands) if c["status"] is None]
     for k, c in enumerate(cands):
         if c["status"] is not None:
-            name, body = items[k]
-            results[k] = empty(name, body, c["status"], c["message"])
+            name, body = items[k][1]
+            results[k] = _empty(name, body, blobs, c["status"], c["message"])
 
     # the spread of the size values: from each body's geometrically best labelling (nearly
     # always its true beads), pooled over the bodies of this frame
     sizes.calibrate([(c["assign"][0], c["depth"][0], c["radius"]) for c in cands
                      if c["status"] is None])
 
-    def rescore(c):
+    def rescore(c, taken):
         a = c["assign"]
-        lost = (a >= 0) & claimed[np.maximum(a, 0)]
+        lost = (a >= 0) & taken[np.maximum(a, 0)]
         a = np.where(lost, -1, a)
         # the lost beads' share of the score (upper bound of what they added: the gain)
         s = c["score"] - gain * np.count_nonzero(lost, axis=1)
@@ -445,15 +543,39 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
         s = np.where(np.count_nonzero(a >= 0, axis=1) >= 4, s, -np.inf)
         return a, s
 
+    def others_best(k, labelling):
+        """What the other pending bodies can still explain once body k takes `labelling`:
+        each one's best score (0: not in the image) with those blobs taken from it (their
+        conflicts among each other are not resolved here)."""
+        taken = claimed.copy()
+        taken[labelling[labelling >= 0]] = True
+        total = 0.0
+        for j in pending:
+            if j != k:
+                s = rescore(cands[j], taken)[1]
+                total += max(float(np.max(s)), 0.0) if s.size else 0.0
+        return total
+
     def decide(k):
-        """Best labelling of body k under the current claims, and its margin."""
-        a, s = rescore(cands[k])
+        """Best labelling of body k under the current claims, and its margin: the
+        log-likelihood ratio of the scene with it against the scene with the best
+        conflicting labelling of k (or k absent), the other pending bodies explained as
+        well as each then can (a rival that would take another body's beads costs that
+        body's evidence)."""
+        a, s = rescore(cands[k], claimed)
         if not s.size or not np.isfinite(np.max(s)):
             return None, -np.inf
-        best = a[int(np.argmax(s))]
-        conflict = _conflicts(best, a) & np.isfinite(s)
-        runner = float(np.max(s[conflict])) if np.any(conflict) else 0.0
-        return best, float(np.max(s)) - max(runner, 0.0)
+        i = int(np.argmax(s))
+        best = a[i]
+        top = float(s[i]) + others_best(k, best)
+        free = others_best(k, np.full(1, -1))  # k absent: the others unconstrained by it
+        runner = free
+        conflict = np.flatnonzero(_conflicts(best, a) & np.isfinite(s))
+        for r in conflict[np.argsort(-s[conflict], kind="stable")]:
+            if float(s[r]) + free <= runner:  # taking blobs only lowers the others' share
+                break
+            runner = max(runner, float(s[r]) + others_best(k, a[r]))
+        return best, top - runner
 
     while pending:
         # the most clearly identified body first: its blobs then drop out of the others'
@@ -464,17 +586,18 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
         best, margin = decided[best_k]
         if best is None:
             for k in pending:
-                name, body = items[k]
-                results[k] = empty(name, body, MatchStatus.NOT_FOUND,
+                name, body = items[k][1]
+                results[k] = _empty(name, body, blobs, MatchStatus.NOT_FOUND,
                                    f"{name}: its candidate blobs all belong to other bodies")
             break
         pending.remove(best_k)
-        name, body = items[best_k]
+        name, body = items[best_k][1]
         results[best_k] = _finish(name, body, best, margin, blobs, ideal, geometry, sigma,
                                   gate, min_margin)
         if results[best_k].found:
             claimed[best[best >= 0]] = True
-    return [results[k] for k in range(len(items))]
+    return {items[k][0]: results[k] for k in results}
+
 
 
 def _finish(name, body, assign, margin, blobs, ideal, geometry, sigma, gate, min_margin):

@@ -37,8 +37,10 @@ class BodyMatch:
         blob_index: `(n,)` index of each bead's blob in `blobs_px` (−1: not seen).
         num_inliers: beads matched to a blob.
         rms_px: RMS reprojection error of the refined pose on its inliers, pixels.
-        margin: log-likelihood ratio of the best hypothesis over the best conflicting one
-            (or over "not in the image"); `inf` is never reported.
+        margin: log-likelihood ratio of the scene with the best hypothesis over the scene
+            with the best conflicting one (or with the body "not in the image"), the other
+            undecided bodies explained as well as each can be in both; `inf` is never
+            reported.
         confidence: `1 / (1 + exp(-margin))`, the probability of the reported labelling
             against its runner-up under the inlier/clutter model.
         ambiguous: the runner-up was within `min_margin` (or the pose has a mirror

@@ -42,6 +42,12 @@ class _Cam:
         d = np.concatenate([x, np.ones((len(px), 1))], axis=1)
         return d / np.linalg.norm(d, axis=1, keepdims=True)
 
+    def project(self, points):
+        """Ideal pixels `(k, 2)` of world points `(k, 3)` (NaN behind the source)."""
+        c = (np.asarray(points, np.float64) - self.source) @ self.frame.T
+        z = np.where(c[:, 2:] > 1e-6, c[:, 2:], np.nan)
+        return self.pp + self.f * c[:, :2] / z
+
 
 def _rotations_to_z(d):
     """`(k,3,3)` rotations `Q` with `Q d = e_z` (Rodrigues about `d × e_z`)."""
