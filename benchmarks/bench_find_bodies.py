@@ -13,7 +13,10 @@ the visible beads have a distance-preserving relabelling, so no image can identi
 "err px": RMS per axis of the correct matches' blob centroids against the true projections
 (what `sigma_px` should be).
 `--bones 4 --jpeg 75`: the hard case of docs/find_bodies.md (beads over cortical capsules,
-8-bit JPEG frames).
+8-bit JPEG frames). `--absent`: the scene's last body is left out of the image but still
+looked for: for it "correct" means not FOUND, "wrong+conf" FOUND (on clutter).
+`--presence-odds`: find_bodies' prior odds of each body being in the image (default 1, the
+function's; `track`'s start uses 100).
 
     python benchmarks/bench_find_bodies.py [--frames 100] [--seed 0] [--sigma 0.05]
         [--no-size-evidence]
@@ -30,7 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from test_find_bodies import GEOMETRY, SIGMA, check, make_scene  # noqa: E402
+from test_find_bodies import GEOMETRY, SIGMA, bodies_of, check, make_scene  # noqa: E402
 
 import diffpose as dp  # noqa: E402
 
@@ -66,12 +69,20 @@ def main(argv=None):
                     help="find_bodies' detection threshold (robust SDs)")
     ap.add_argument("--no-size-evidence", action="store_true",
                     help="score labellings by geometry alone (find_bodies(size_evidence=False))")
+    ap.add_argument("--absent", action="store_true",
+                    help="leave each scene's last body out of the image, still looking for it")
+    ap.add_argument("--presence-odds", type=float, default=1.0,
+                    help="find_bodies(presence_odds=...)")
     args = ap.parse_args(argv)
     opts = dict(sigma_px=args.sigma, size_evidence=not args.no_size_evidence,
-                min_contrast=args.min_contrast)
+                min_contrast=args.min_contrast, presence_odds=args.presence_odds)
 
     def scene(kind, seed):
-        img, bodies, truth = make_scene(kind, seed, bones=args.bones)
+        if args.absent:  # the bodies make_scene would draw; the last one not rendered
+            bodies = bodies_of(kind, np.random.default_rng(seed))
+            img, _, truth = make_scene(kind, seed, bones=args.bones, bodies=bodies[:-1])
+        else:
+            img, bodies, truth = make_scene(kind, seed, bones=args.bones)
         if args.jpeg:
             import cv2
 
@@ -103,8 +114,8 @@ def main(argv=None):
             dp.find_bodies(img, bodies, GEOMETRY, **opts)
             times.append(time.perf_counter() - t0)
             for m in matches:
-                c, w = check(m, truth)
-                if c:
+                c, w = check(m, truth) if m.name in truth else (not m.found, m.found)
+                if c and m.found:
                     seen = np.all(np.isfinite(m.pixels), axis=1)
                     errs.append((m.pixels - truth[m.name][1])[seen])
                 correct += c
@@ -112,7 +123,7 @@ def main(argv=None):
                 total += 1
                 if not c:
                     body = next(b for b in bodies if b.name == m.name)
-                    sym = symmetric(body.markers_mm, truth[m.name][2])
+                    sym = m.name in truth and symmetric(body.markers_mm, truth[m.name][2])
                     inherent += sym and not w
                     failures.append((not w, seed, m.name, m.status.name,
                                      "symmetric" if sym else "", m.message))

@@ -239,6 +239,9 @@ def test_argument_errors():
         dp.find_bodies(image, bodies, GEOMETRY, blobs_px=np.zeros((4, 3)))
     with pytest.raises(TypeError, match="size_evidence must be True or False"):
         dp.find_bodies(image, bodies, GEOMETRY, size_evidence="yes")
+    for odds in (0.0, -1.0, np.nan, np.inf):
+        with pytest.raises(ValueError, match="presence_odds"):
+            dp.find_bodies(image, bodies, GEOMETRY, presence_odds=odds)
 
 
 def test_distortion_model_is_applied():
@@ -285,12 +288,52 @@ def test_monte_carlo_identification_rate(kind, least):
     assert correct >= least * total, f"{correct}/{total}"
 
 
+@pytest.mark.slow
+def test_a_body_that_is_not_in_the_image_is_not_found_on_clutter():
+    """Seed-fixed: 12 frames of each scene with its last body left out of the image but looked
+    for. Any three blobs fit three beads exactly and of the many triples tried some fourth
+    bead lands on a blob by chance: scored against "not in the image" = 0, such chance fits
+    were FOUND with margins up to 67 (measured on 30 frames each: the knee's tibia 7, the
+    skull 8, a 5-bead body 2). Against what a chance fit scores (three beads' gain and the
+    log of the triples tried) none is; the bodies that are there are still found."""
+    found = correct = total = 0
+    for kind in ("knee", "stylus", "three"):
+        for seed in range(12):
+            bodies = bodies_of(kind, np.random.default_rng(seed))
+            image, _, truth = make_scene(kind, seed, bodies=bodies[:-1])
+            matches = dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA)
+            found += matches[-1].found
+            assert np.all(np.isnan(matches[-1].pixels)) or matches[-1].found
+            correct += sum(check(m, truth)[0] for m in matches[:-1])
+            total += len(matches) - 1
+    assert found == 0
+    assert correct >= 0.9 * total, f"{correct}/{total}"
+
+
+def test_four_beads_alone_need_a_prior_of_presence():
+    """The skull of this frame shows 4 beads and no rival labelling: its evidence against a
+    chance fit of clutter is 6.5 (< min_margin 9), so by default it is NOT_FOUND with a
+    message saying why; told that it is in the frame (`presence_odds=100`, what `track`'s
+    start passes) it is found, correctly, with the margin larger by log(100)."""
+    image, bodies, truth = make_scene("stylus", 1)
+    plain = {m.name: m for m in dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA)}
+    told = {m.name: m for m in dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA,
+                                              presence_odds=100.0)}
+    assert plain["skull"].status == dp.MatchStatus.NOT_FOUND
+    assert "chance fit" in plain["skull"].message and "presence_odds" in plain["skull"].message
+    assert check(told["skull"], truth)[0], told["skull"].message
+    assert told["skull"].num_inliers == 4
+    assert told["skull"].margin == pytest.approx(plain["skull"].margin + np.log(100.0), abs=1e-6)
+
+
 @pytest.mark.parametrize("kind,seed", [("knee", 0), ("three", 1)])
 def test_identifies_bodies_over_bone(kind, seed):
     """Beads over four hollow cortical capsules (bone edges through the beads' background
-    rings, the size values' hardest case short of compression): every body found."""
+    rings, the size values' hardest case short of compression): every body found, said to be
+    in the frame as at the start of tracking (a 4-bead body of the 3 x 5 frame is 8.4 clearer
+    than a chance fit, below `min_margin`, at the default `presence_odds`)."""
     image, bodies, truth = make_scene(kind, seed, bones=4)
-    for m in dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA):
+    for m in dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA, presence_odds=100.0):
         assert check(m, truth)[0], m.message
 
 
@@ -322,15 +365,18 @@ def test_compressed_frame_over_bone_strongest_blobs_first():
     4-tuples with artefacts rival the true labellings (measured: 3 x 5 beads identified in
     10% of such frames); `find_bodies` first identifies among the blobs of at least a tenth
     of the strongest beads' contrast (measured 100%). The same blobs passed as `blobs_px`
-    (no contrasts: one pass over all) leave bodies unidentified in this frame."""
+    (no contrasts: one pass over all) leave bodies unidentified in this frame. As at the start
+    of tracking, the bodies are said to be in the frame (`presence_odds=100`): a 4-bead body
+    of this frame is otherwise no clearer than a chance fit."""
     image, bodies, truth = make_scene("three", 3, bones=4)
     image = _jpeg(image)
-    matches = dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA)
+    matches = dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA, presence_odds=100.0)
     for m in matches:
         assert check(m, truth)[0], m.message
     blobs = matches[0].blobs_px
     assert len(blobs) > 15 + 20 + 30  # the artefacts are there
-    flat = dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA, blobs_px=blobs)
+    flat = dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA, blobs_px=blobs,
+                          presence_odds=100.0)
     assert not all(check(m, truth)[0] for m in flat)
     assert not any(check(m, truth)[1] for m in flat)  # unsure, never wrong
 
@@ -356,7 +402,8 @@ def test_a_rival_that_takes_another_bodys_beads_pays_for_them():
     compressed frame body0's runner-up labelling takes two of body1's beads and body1's
     takes one of body0's: per body both margins were ~2 (each body AMBIGUOUS, each waiting
     for the other to be decided first). A rival that takes another body's beads costs that
-    body's evidence, and both are found."""
+    body's evidence (net of what a chance fit would score), and both are found (said to be
+    in the frame, as at the start of tracking)."""
     from diffpose.images._find import _detect_at_radii, _strong_blobs
 
     image, bodies, truth = make_scene("three", 7, bones=4)
@@ -365,7 +412,8 @@ def test_a_rival_that_takes_another_bodys_beads_pays_for_them():
                                        max_blobs=200)
     strong = _strong_blobs(contrast, 15)
     assert strong is not None
-    for m in dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA, blobs_px=blobs[strong]):
+    for m in dp.find_bodies(image, bodies, GEOMETRY, sigma_px=SIGMA, blobs_px=blobs[strong],
+                            presence_odds=100.0):
         assert check(m, truth)[0], m.message
         assert m.margin > 9.0
 

@@ -77,6 +77,9 @@ from ._hypotheses import (
 from ._sizes import SizeEvidence, blob_attenuation
 
 __all__ = ["BodyMatch", "MatchStatus", "find_bodies"]
+
+# `presence_odds` where the user has said the bodies are in the frame (`track`'s start)
+START_PRESENCE_ODDS = 100.0
 def _as_bodies(bodies) -> list[tuple[str, RigidBody]]:
     """Named bodies from a RigidBody, a list of them, a dict name → RigidBody or (n,3) array
     (an unordered bead list, e.g. an XMALab reference file)."""
@@ -196,7 +199,8 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
                 magnification=(1.1, 2.0), sigma_px: float = 0.3, max_hidden: int = 2,
                 min_margin: float = 9.0, visible_odds: float = 9.0, blobs_px=None,
                 min_contrast: float = 6.0, max_blobs: int = 200, mask=None,
-                max_hypotheses: int = 1024, size_evidence: bool = True) -> list[BodyMatch]:
+                max_hypotheses: int = 1024, size_evidence: bool = True,
+                presence_odds: float = 1.0) -> list[BodyMatch]:
     """Identify the beads of every body in one radiograph, with no user input.
 
     Arguments:
@@ -233,6 +237,17 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
             body), at the spread measured in this frame (`_sizes.py`). Turn off for bodies
             whose `radius_mm` is not known (an unordered bead list gets 0.5 mm for all:
             equal sizes, which is what the term then assumes).
+        presence_odds: prior odds that each body is in the image at all. A body's best
+            labelling must beat "not in the image" by `min_margin`, and a chance fit of
+            clutter is what "not in the image" produces: any three blobs fit three beads
+            exactly (a pose has 6 degrees of freedom), and of the many triples tried some
+            fourth bead lands on a blob by chance. So the labelling's evidence against
+            absence is its score less three beads' gain and the log of the number of
+            triples tried (for 4 beads among 25-35 blobs at sigma_px 0.05: one bead's gain,
+            ~17, against 8-12): four beads alone hardly show that a body is there; five or
+            more do. Where
+            the body is known to be in the frame (the start of tracking: `initial_pixels`
+            passes 100), say so here; the margins against rival labellings are unchanged.
 
     Returns:
         One `BodyMatch` per body, in the order given. Never raises for data problems (no
@@ -271,6 +286,9 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
             or max_hypotheses < 64:
         raise ValueError(f"find_bodies: max_hypotheses must be an integer ≥ 64; got "
                          f"{max_hypotheses!r}.")
+    log_prior = math.log(_positive(presence_odds, "presence_odds"))
+    if not math.isfinite(log_prior):
+        raise ValueError(f"find_bodies: presence_odds must be finite; got {presence_odds!r}.")
     if not isinstance(size_evidence, (bool, np.bool_)):
         raise TypeError(f"find_bodies: size_evidence must be True or False; got "
                         f"{size_evidence!r}.")
@@ -308,7 +326,7 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
     s_lo, s_hi = m_lo / float(np.max(cam.spacing)), m_hi / float(np.min(cam.spacing))
     run = dict(cam=cam, geometry=geometry, shape=img.shape, scale=(s_lo, s_hi),
                magnification=(m_lo, m_hi), sigma=sigma, odds=odds, max_hidden=max_hidden,
-               max_hypotheses=max_hypotheses, min_margin=min_margin)
+               max_hypotheses=max_hypotheses, min_margin=min_margin, log_prior=log_prior)
 
     # strongest blobs first: where the frame also holds many blobs far fainter than its
     # strongest ones (compression blocks, noise over bone: chance 4-tuples among them make
@@ -395,7 +413,7 @@ def _complete(body, match, sub, blobs, ideal, claimed, *, cam, geometry, sigma, 
 
 
 def _identify(items, blobs, ideal, att, claimed, *, cam, geometry, shape, scale,
-              magnification, sigma, odds, max_hidden, max_hypotheses, min_margin):
+              magnification, sigma, odds, max_hidden, max_hypotheses, min_margin, log_prior):
     """Steps 2-6 for the bodies `items` (`(index, (name, body))`) among `blobs` (`ideal`:
     undistorted; `att`: their size values; `claimed`: blobs already taken by other bodies).
     Returns `{index: BodyMatch}`."""
@@ -515,9 +533,12 @@ def _identify(items, blobs, ideal, att, claimed, *, cam, geometry, shape, scale,
         a2, first = np.unique(a2, axis=0, return_index=True)
         sc, depth = sc[first], depth[first]
         order = np.argsort(-sc, kind="stable")
+        # what "not in the image" scores: three beads fit exactly, and the best of the
+        # `in_range` triples tried may find a fourth by chance (look-elsewhere)
+        null = 3.0 * gain + math.log(max(in_range, 1)) - log_prior
         cands.append(dict(status=None, assign=a2[order], score=sc[order], depth=depth[order],
                           radius=np.broadcast_to(np.asarray(body.radius_mm, np.float64),
-                                                 (n,)), model=model))
+                                                 (n,)), model=model, null=null))
 
     # 3. assignment across bodies, strongest first
     results: dict[int, BodyMatch] = {}
@@ -552,7 +573,7 @@ def _identify(items, blobs, ideal, att, claimed, *, cam, geometry, shape, scale,
         total = 0.0
         for j in pending:
             if j != k:
-                s = rescore(cands[j], taken)[1]
+                s = rescore(cands[j], taken)[1] - cands[j]["null"]
                 total += max(float(np.max(s)), 0.0) if s.size else 0.0
         return total
 
@@ -564,7 +585,8 @@ def _identify(items, blobs, ideal, att, claimed, *, cam, geometry, shape, scale,
         body's evidence)."""
         a, s = rescore(cands[k], claimed)
         if not s.size or not np.isfinite(np.max(s)):
-            return None, -np.inf
+            return None, -np.inf, False
+        s = s - cands[k]["null"]  # relative to "not in the image"
         i = int(np.argmax(s))
         best = a[i]
         top = float(s[i]) + others_best(k, best)
@@ -575,7 +597,7 @@ def _identify(items, blobs, ideal, att, claimed, *, cam, geometry, shape, scale,
             if float(s[r]) + free <= runner:  # taking blobs only lowers the others' share
                 break
             runner = max(runner, float(s[r]) + others_best(k, a[r]))
-        return best, top - runner
+        return best, top - runner, runner == free
 
     while pending:
         # the most clearly identified body first: its blobs then drop out of the others'
@@ -583,7 +605,7 @@ def _identify(items, blobs, ideal, att, claimed, *, cam, geometry, shape, scale,
         # body has claimed them)
         decided = {k: decide(k) for k in pending}
         best_k = max(pending, key=lambda k: decided[k][1])
-        best, margin = decided[best_k]
+        best, margin, chance = decided[best_k]
         if best is None:
             for k in pending:
                 name, body = items[k][1]
@@ -593,14 +615,16 @@ def _identify(items, blobs, ideal, att, claimed, *, cam, geometry, shape, scale,
         pending.remove(best_k)
         name, body = items[best_k][1]
         results[best_k] = _finish(name, body, best, margin, blobs, ideal, geometry, sigma,
-                                  gate, min_margin)
+                                  gate, min_margin, chance)
         if results[best_k].found:
             claimed[best[best >= 0]] = True
     return {items[k][0]: results[k] for k in results}
 
 
-
-def _finish(name, body, assign, margin, blobs, ideal, geometry, sigma, gate, min_margin):
+def _finish(name, body, assign, margin, blobs, ideal, geometry, sigma, gate, min_margin,
+            chance=False):
+    """The refined pose of the chosen labelling and its status; `chance`: the runner-up was
+    "not in the image" (a chance fit of clutter), not another labelling."""
     n = len(assign)
     assign = np.array(assign)
     for _ in range(3):
@@ -622,6 +646,13 @@ def _finish(name, body, assign, margin, blobs, ideal, geometry, sigma, gate, min
         status = MatchStatus.LOW_CONFIDENCE
         msg = (f"{name}: the best labelling ({ninl} beads) does not fit at the noise level "
                f"({status_core!r}: rms {rms:.3g} px at sigma_px {sigma:.3g})")
+    elif margin < min_margin and chance:
+        status = MatchStatus.NOT_FOUND
+        msg = (f"{name}: not found: the best labelling ({ninl} beads) is no clearer evidence "
+               f"than a chance fit of clutter would be (margin {margin:.3g} < "
+               f"{min_margin:.3g}); more visible beads, presence_odds if the body is known "
+               f"to be in the image, or initial_px")
+        ambiguous = False
     elif ambiguous:
         status = MatchStatus.AMBIGUOUS
         why = ("its pose has a mirror solution that fits as well"
@@ -645,6 +676,9 @@ def initial_pixels(image, bodies: Mapping[str, RigidBody], geometry: XrayGeometr
                    **kwargs) -> dict[str, np.ndarray]:
     """First-frame bead positions `{name: (n, 2)}` for `track(initial_px=None)`, from
     `find_bodies`; a `ValueError` naming every body that was not found confidently."""
+    # the user says these bodies are in the frame: a 4-bead fit needs no more evidence of
+    # presence (its rivals must still be beaten by min_margin)
+    kwargs.setdefault("presence_odds", START_PRESENCE_ODDS)
     matches = find_bodies(image, dict(bodies), geometry, detection=detection,
                           distortion=distortion, **kwargs)
     bad = [m for m in matches if not m.found]
