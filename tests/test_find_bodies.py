@@ -565,3 +565,21 @@ def test_two_bead_sizes_are_detected_at_their_own_radii():
         px, vis = truth[m.name][1], truth[m.name][2]
         d = np.linalg.norm(px[vis][:, None] - m.blobs_px[None], axis=2).min(1)
         assert np.all(d < 0.05), (m.name, d)
+
+
+def test_the_blob_cap_keeps_the_strongest_of_every_bead_size():
+    """Blobs of the detection radii (stylus balls and skull beads) are merged and then cut to
+    `max_blobs` by contrast, not in radius order (cut in that order, the smaller beads' blobs
+    came last and went first: a JPEG frame of more than 200 blobs lost the skull's beads)."""
+    from diffpose.images._find import _detect_at_radii, _radius_groups
+
+    image, bodies, _ = make_scene("stylus", 4)
+    r_mm = np.concatenate([np.atleast_1d(np.asarray(b.radius_mm, float)) for b in bodies])
+    radii = _radius_groups(r_mm * np.sqrt(1.1 * 2.0) / 0.2)
+    assert len(radii) == 2
+    full, c_full = _detect_at_radii(image, radii, min_contrast=6.0, max_blobs=200)
+    assert np.all(np.diff(c_full) <= 0)
+    k = 12
+    cut, c_cut = _detect_at_radii(image, radii, min_contrast=6.0, max_blobs=k)
+    np.testing.assert_allclose(c_cut, c_full[:k])
+    np.testing.assert_allclose(cut, full[:k])

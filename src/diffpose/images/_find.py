@@ -155,12 +155,12 @@ def _radius_groups(radii, ratio=1.3):
 
 def _detect_at_radii(img, radii, **kw):
     """`detect_blobs` at each radius, merged, with each blob's contrast (its peak LoG response
-    in robust SDs). Bodies with beads of different sizes (a stylus' 1.6 mm balls and 1 mm
-    tantalum beads) are each detected at their own scale: a bead much larger than
-    `radius_px` has its centroid biased by the refinement's background ring lying on the
-    bead. A blob of a smaller scale within the larger radius of a larger-scale blob is the
-    same bead and dropped, unless two or more of them fall there (two small beads that the
-    larger scale merged: then the merged blob is dropped instead)."""
+    in robust SDs), strongest first. Bodies with beads of different sizes (a stylus' 1.6 mm
+    balls and 1 mm tantalum beads) are each detected at their own scale: a bead much larger
+    than `radius_px` has its centroid biased by the refinement's background ring lying on
+    the bead. A blob of a smaller scale within the larger radius of a larger-scale blob is
+    the same bead and dropped, unless two or more of them fall there (two small beads that
+    the larger scale merged: then the merged blob is dropped instead)."""
     kept, kc = _detect_scored(img, radii[-1], **kw)
     for r in reversed(radii[:-1]):
         small, sc = _detect_scored(img, r, **kw)
@@ -172,8 +172,11 @@ def _detect_at_radii(img, radii, **kw):
         keep_small = ~np.any(near[:, ~merged], axis=1)
         kept = np.concatenate([kept[~merged], small[keep_small]])
         kc = np.concatenate([kc[~merged], sc[keep_small]])
+    # strongest first over all radii, then the cap (cut in radius order, the smaller beads'
+    # blobs came last and went first: a JPEG frame of > 200 blobs lost the skull's beads)
+    order = np.argsort(-kc, kind="stable")
     limit = kw.get("max_blobs", len(kept))
-    return kept[:limit], kc[:limit]
+    return kept[order][:limit], kc[order][:limit]
 
 
 def _conflicts(best, others):
