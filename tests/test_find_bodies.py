@@ -505,6 +505,25 @@ def test_real_video_blobs_match_xmalab_points():
         assert found / total >= 0.99, f"camera {cam}: {found}/{total}"
 
 
+@pytest.mark.skipif(not DATA.exists(), reason="../shared/data/xromm_pig_trial01 is absent")
+def test_real_video_has_no_faint_population_for_strongest_first():
+    """Strongest-blobs-first changes nothing on the real intensifier video: its beads stand
+    8-25 robust SDs among other blobs of 6-18, no blob falls below a tenth of the strongest
+    beads' contrast, so `find_bodies` makes one pass over all blobs there (measured: every
+    frame of both cameras). Every third frame is checked."""
+    from diffpose.images._find import _detect_at_radii, _strong_blobs
+
+    params = dp.DetectionParams(polarity="dark")
+    for cam in (1, 2):
+        names, frames = _real_video(cam)
+        for f, grey, _ in frames:
+            if f % 3:
+                continue
+            _, contrast = _detect_at_radii(grey, [2.5], params=params, min_contrast=6.0,
+                                           max_blobs=200)
+            assert _strong_blobs(contrast, len(names)) is None, (cam, f)
+
+
 def test_track_starts_by_itself_on_a_knee_cine():
     """`track` with no initial positions: find_bodies gives the first frame's beads."""
     seq = sim.knee_flexion_sequence(fps=30, cycles=0.3, seed=4)

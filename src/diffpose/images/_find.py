@@ -80,6 +80,8 @@ __all__ = ["BodyMatch", "MatchStatus", "find_bodies"]
 
 # `presence_odds` where the user has said the bodies are in the frame (`track`'s start)
 START_PRESENCE_ODDS = 100.0
+
+
 def _as_bodies(bodies) -> list[tuple[str, RigidBody]]:
     """Named bodies from a RigidBody, a list of them, a dict name → RigidBody or (n,3) array
     (an unordered bead list, e.g. an XMALab reference file)."""
@@ -248,9 +250,9 @@ def find_bodies(image, bodies, geometry: XrayGeometry, *, distortion=None,
             absence is its score less three beads' gain and the log of the number of
             triples tried (for 4 beads among 25-35 blobs at sigma_px 0.05: one bead's gain,
             ~17, against 8-12): four beads alone hardly show that a body is there; five or
-            more do. Where
-            the body is known to be in the frame (the start of tracking: `initial_pixels`
-            passes 100), say so here; the margins against rival labellings are unchanged.
+            more do. Where the body is known to be in the frame (the start of tracking:
+            `initial_pixels` passes 100), say so here; the margins against rival
+            labellings are unchanged.
 
     Returns:
         One `BodyMatch` per body, in the order given. Never raises for data problems (no
@@ -367,6 +369,16 @@ def _strong_blobs(contrast, num_beads, ratio=0.1):
     return strong if 4 <= np.count_nonzero(strong) < len(contrast) else None
 
 
+def _bead_positions(quat, trans, markers):
+    """World positions `(H, n, 3)` of the beads under poses `quat (H, 4)` / `(4,)` and
+    `trans (H, 3)` / `(3,)`, in NumPy (eager JAX ops would compile for every count H)."""
+    q = np.atleast_2d(np.asarray(quat, np.float64))
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    rot = np.array(rotation_entries(tuple(q[:, k] for k in range(4))))  # (3, 3, H)
+    return (np.einsum("ijh,nj->hni", rot, np.asarray(markers, np.float64))
+            + np.atleast_2d(np.asarray(trans, np.float64))[:, None])
+
+
 def _empty(name, body, blobs, status, message):
     n = body.markers_mm.shape[0]
     return BodyMatch(name, _nan_pose(), np.full((n, 2), np.nan), np.full(n, -1), 0,
@@ -391,10 +403,8 @@ def _complete(body, match, sub, blobs, ideal, claimed, *, cam, geometry, sigma, 
     labelling is kept when the completed one does not pass."""
     assign = np.where(match.blob_index >= 0, sub[np.maximum(match.blob_index, 0)], -1)
     _, gate = _gain(len(blobs), shape, sigma, odds)
-    q = np.asarray(match.pose.quaternion_wxyz, np.float64)
-    rot = np.array(rotation_entries(tuple(q / np.linalg.norm(q))))
-    pred = cam.project(np.asarray(body.markers_mm, np.float64) @ rot.T
-                       + np.asarray(match.pose.translation_mm, np.float64))
+    pred = cam.project(_bead_positions(match.pose.quaternion_wxyz, match.pose.translation_mm,
+                                       body.markers_mm)[0])
     free = ~claimed
     free[assign[assign >= 0]] = False
     added = False
@@ -520,10 +530,8 @@ def _identify(items, blobs, ideal, att, claimed, *, cam, geometry, shape, scale,
         a2, _, sc = _verify(mk, q, t, blobs_pad, blob_ok, geometry, gate, sigma, gain)
         a2, sc = np.asarray(a2)[:len(top)], np.asarray(sc)[:len(top)]
         # each bead's depth along the detector normal (its image scale f / z), for the size
-        # evidence; in NumPy (eager JAX ops would compile for every hypothesis count)
-        qn = q[:len(top)] / np.linalg.norm(q[:len(top)], axis=1, keepdims=True)
-        rot = np.array(rotation_entries(tuple(qn[:, k] for k in range(4))))  # (3, 3, H)
-        world = np.einsum("ijh,nj->hni", rot, np.asarray(model.markers)) + t[:len(top), None]
+        # evidence
+        world = _bead_positions(q[:len(top)], t[:len(top)], model.markers)
         depth = (world - cam.source) @ cam.frame[2]
         sc = np.where(np.isfinite(sc) & (np.count_nonzero(a2 >= 0, 1) >= 4), sc, -np.inf)
         good = np.isfinite(sc)
