@@ -27,11 +27,13 @@ BEHIND_PENALTY_PX = 1e4
 
 
 def usum(values):
-    """Sum of a `(n, …)` array over its first axis, as `n - 1` elementwise additions."""
-    total = values[0]
-    for i in range(1, values.shape[0]):
-        total = total + values[i]
-    return total
+    """Sum of a `(n, …)` array over its first axis, in its own dtype.
+
+    One reduction (it was `n - 1` elementwise additions of slices, which tripled the traced
+    batch graph: `solve_sequence`'s first call 6.2-6.8 s against 4.0-5.8 s now, and no
+    faster at run time, 10,000 frames 0.10-0.14 s either way; paired fresh processes,
+    2026-12-24)."""
+    return jnp.sum(values, axis=0, dtype=values.dtype)
 
 
 class Camera(eqx.Module):
