@@ -174,6 +174,27 @@ def test_float32_inputs_work(body, geometry):
     assert np.asarray(clean.num_steps).max() <= 16
 
 
+def test_sums_over_markers_keep_their_dtype(body, geometry):
+    """`usum` (every sum over markers in the solver) is one reduction in its input's dtype:
+    int32 counts stay int32 under x64 (a plain `jnp.sum` makes them int64), float32 stays
+    float32; the values are the plain sums. The fit's counts are int32."""
+    from diffpose.estimate._camera import usum
+
+    counts = jnp.asarray(np.array([1, 0, 1, 1, 0, 1, 1, 1], np.int32))
+    assert usum(counts).dtype == jnp.int32 and int(usum(counts)) == 6
+    rng = np.random.default_rng(5)
+    for dtype in (np.float32, np.float64):
+        x = rng.normal(size=(8, 3, 2)).astype(dtype)
+        out = usum(jnp.asarray(x))
+        assert out.dtype == dtype and out.shape == (3, 2)
+        np.testing.assert_allclose(np.asarray(out), x.sum(axis=0), rtol=1e-5)
+    _, noisy, _ = random_frames(body, geometry, 3, 0.1, seed=6)
+    noisy[1, :3] = np.nan
+    fit = dp.solve_sequence(body, noisy, geometry, sigma_px=0.1)
+    assert fit.num_visible.dtype == jnp.int32
+    np.testing.assert_array_equal(np.asarray(fit.num_visible), [8, 5, 8])
+
+
 def test_bad_input_messages(body, geometry):
     _, noisy, _ = random_frames(body, geometry, 3, 0.1)
     with pytest.raises(ValueError, match=r"shape \(T, 8, 2\)"):
