@@ -566,25 +566,27 @@ def _identify(items, blobs, ideal, att, claimed, *, cam, geometry, shape, scale,
                      if c["status"] is None])
 
     def rescore(c, taken):
+        """Labellings of candidate set `c` with the blobs `taken` dropped, and their scores
+        relative to "not in the image" (`c["null"]`, what a chance fit scores)."""
         a = c["assign"]
         lost = (a >= 0) & taken[np.maximum(a, 0)]
         a = np.where(lost, -1, a)
         # the lost beads' share of the score (upper bound of what they added: the gain)
         s = c["score"] - gain * np.count_nonzero(lost, axis=1)
-        s = s + sizes(a, c["depth"], c["radius"])
+        s = s + sizes(a, c["depth"], c["radius"]) - c["null"]
         s = np.where(np.count_nonzero(a >= 0, axis=1) >= 4, s, -np.inf)
         return a, s
 
     def others_best(k, labelling):
         """What the other pending bodies can still explain once body k takes `labelling`:
-        each one's best score (0: not in the image) with those blobs taken from it (their
-        conflicts among each other are not resolved here)."""
+        each one's best score over "not in the image" (at least 0) with those blobs taken
+        from it (their conflicts among each other are not resolved here)."""
         taken = claimed.copy()
         taken[labelling[labelling >= 0]] = True
         total = 0.0
         for j in pending:
             if j != k:
-                s = rescore(cands[j], taken)[1] - cands[j]["null"]
+                s = rescore(cands[j], taken)[1]
                 total += max(float(np.max(s)), 0.0) if s.size else 0.0
         return total
 
@@ -597,7 +599,6 @@ def _identify(items, blobs, ideal, att, claimed, *, cam, geometry, shape, scale,
         a, s = rescore(cands[k], claimed)
         if not s.size or not np.isfinite(np.max(s)):
             return None, -np.inf, False
-        s = s - cands[k]["null"]  # relative to "not in the image"
         i = int(np.argmax(s))
         best = a[i]
         top = float(s[i]) + others_best(k, best)
