@@ -153,48 +153,57 @@ def block_tridiagonal_cholesky(d, e):
     return lowers, cs
 
 
-def block_tridiagonal_solve(lowers, cs, rhs):
-    """Solve `L Lᵀ x = rhs` with `rhs (S, n)`."""
-    tri = jax.scipy.linalg.solve_triangular
+def inverse_lowers(lowers):
+    """`L_s⁻¹` of every diagonal factor, batched (one triangular solve outside any scan), so
+    that the solves and the selected inversion below are matrix products inside their scans:
+    a triangular solve inside a `lax.scan` step costs XLA's CPU backend several times a 12 × 12
+    product (the whole solve 12 vs 5 ms, the marginals 26 vs 17 ms at 10,240 frames)."""
+    eye = jnp.eye(lowers.shape[-1], dtype=lowers.dtype)
+    return jax.vmap(lambda lower: jax.scipy.linalg.solve_triangular(lower, eye, lower=True))(
+        lowers)
+
+
+def block_tridiagonal_solve(linv, cs, rhs):
+    """Solve `L Lᵀ x = rhs` with `rhs (S, n)`, given `L_s⁻¹` (`inverse_lowers`) and `C_s`."""
 
     def fwd(y_prev, inputs):
-        lower, c, b = inputs
-        y = tri(lower, b - c @ y_prev, lower=True)
+        li, c, b = inputs
+        y = li @ (b - c @ y_prev)
         return y, y
 
-    _, ys = jax.lax.scan(fwd, jnp.zeros_like(rhs[0]), (lowers, cs, rhs))
+    _, ys = jax.lax.scan(fwd, jnp.zeros_like(rhs[0]), (linv, cs, rhs))
     c_next = jnp.concatenate([cs[1:], jnp.zeros_like(cs[:1])])
 
     def bwd(x_next, inputs):
-        lower, c_n, y = inputs
-        x = tri(lower.T, y - c_n.T @ x_next, lower=False)
+        li, c_n, y = inputs
+        x = li.T @ (y - c_n.T @ x_next)
         return x, x
 
-    _, xs = jax.lax.scan(bwd, jnp.zeros_like(rhs[0]), (lowers, c_next, ys), reverse=True)
+    _, xs = jax.lax.scan(bwd, jnp.zeros_like(rhs[0]), (linv, c_next, ys), reverse=True)
     return xs
 
 
-def block_tridiagonal_marginals(lowers, cs):
-    """Diagonal blocks `(S, n, n)` of `A⁻¹` from its factor, by the backward recursion
-    `Σ_s = L_s^{-T} (I + C_{s+1}ᵀ Σ_{s+1} C_{s+1}) L_s^{-1}` (selected inversion)."""
-    tri = jax.scipy.linalg.solve_triangular
+def block_tridiagonal_marginals(linv, cs):
+    """Diagonal blocks `(S, n, n)` of `A⁻¹` from its factor (`L_s⁻¹`, `C_s`), by the backward
+    recursion `Σ_s = L_s^{-T} (I + C_{s+1}ᵀ Σ_{s+1} C_{s+1}) L_s^{-1}` (selected inversion),
+    written as `Σ_s = L_s^{-T} L_s^{-1} + M_sᵀ Σ_{s+1} M_s` with `M_s = C_{s+1} L_s^{-1}`:
+    everything but the two products with `Σ_{s+1}` is batched outside the scan."""
     c_next = jnp.concatenate([cs[1:], jnp.zeros_like(cs[:1])])
-    eye = jnp.eye(lowers.shape[-1], dtype=lowers.dtype)
+    own = jnp.einsum("sji,sjk->sik", linv, linv)
+    m = c_next @ linv
 
     def bwd(sigma_next, inputs):
-        lower, c_n = inputs
-        linv = tri(lower, eye, lower=True)
-        inner = eye + c_n.T @ sigma_next @ c_n
-        sigma = linv.T @ inner @ linv
+        own_s, m_s = inputs
+        sigma = own_s + m_s.T @ sigma_next @ m_s
         sigma = 0.5 * (sigma + sigma.T)
         return sigma, sigma
 
-    _, sigmas = jax.lax.scan(bwd, jnp.zeros_like(lowers[0]), (lowers, c_next), reverse=True)
+    _, sigmas = jax.lax.scan(bwd, jnp.zeros_like(linv[0]), (own, m), reverse=True)
     return sigmas
 
 
 class BandedState(eqx.Module):
-    lowers: jnp.ndarray
+    linv: jnp.ndarray  # L_s⁻¹ of the factor's diagonal blocks (`inverse_lowers`)
     cs: jnp.ndarray
     frames: jnp.ndarray | None
     prior: jnp.ndarray | None
@@ -206,7 +215,7 @@ def factor_least_squares(frames, prior, num_frames) -> BandedState:
     b0, b1, b2 = _normal_band(frames, prior, num_frames)
     d, e, _ = _super_blocks(b0, b1, b2)
     lowers, cs = block_tridiagonal_cholesky(d, e)
-    return BandedState(lowers, cs, frames, prior)
+    return BandedState(inverse_lowers(lowers), cs, frames, prior)
 
 
 class BandedSequenceSolver(lx.AbstractLinearSolver):
@@ -224,7 +233,7 @@ class BandedSequenceSolver(lx.AbstractLinearSolver):
         b0, b1, b2 = _band_from_square(operator, self.num_frames, dtype)
         d, e, _ = _super_blocks(b0, b1, b2)
         lowers, cs = block_tridiagonal_cholesky(d, e)
-        return BandedState(lowers, cs, None, None)
+        return BandedState(inverse_lowers(lowers), cs, None, None)
 
     def compute(self, state: BandedState, vector, options):
         del options
@@ -245,10 +254,10 @@ class BandedSequenceSolver(lx.AbstractLinearSolver):
     def solve_normal(self, state: BandedState, rhs):
         """`(JᵀJ)⁻¹ rhs` for a right-hand side `(T, 6)` already in parameter space."""
         t = self.num_frames
-        s = state.lowers.shape[0]
+        s = state.linv.shape[0]
         pad = s * SUPER - t
         rhs = jnp.concatenate([rhs, jnp.zeros((pad, 6), rhs.dtype)]).reshape(s, 6 * SUPER)
-        return block_tridiagonal_solve(state.lowers, state.cs, rhs).reshape(-1, 6)[:t]
+        return block_tridiagonal_solve(state.linv, state.cs, rhs).reshape(-1, 6)[:t]
 
     def transpose(self, state, options):
         if state.frames is not None:
@@ -263,7 +272,7 @@ class BandedSequenceSolver(lx.AbstractLinearSolver):
 
     def marginal_covariances(self, state: BandedState):
         """Diagonal 6×6 blocks `(T, 6, 6)` of `(JᵀJ)⁻¹`."""
-        sig = block_tridiagonal_marginals(state.lowers, state.cs)
+        sig = block_tridiagonal_marginals(state.linv, state.cs)
         s = sig.shape[0]
         blocks = jnp.stack([sig[:, 6 * a:6 * a + 6, 6 * a:6 * a + 6] for a in range(SUPER)],
                            axis=1)
