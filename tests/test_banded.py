@@ -178,9 +178,15 @@ def test_real_smoothed_linearisation(body, tilted_geometry):
         state = solver.init(op, {})
         x, result, _ = solver.compute(state, r0, {})
         flat = lambda u: jnp.concatenate([t.ravel() for t in jax.tree.leaves(fn(u))])  # noqa: E731
-        return r0, state, x, result, solver.marginal_covariances(state), jax.jacfwd(flat)(v)
+        # the smoother's solver probes rotation and translation together (9 prior JVPs)
+        sep = _banded.BandedSequenceSolver(num, separable=True).init(op, {})
+        return (r0, state, x, result, solver.marginal_covariances(state), jax.jacfwd(flat)(v),
+                sep)
 
-    r0, state, x, result, cov, jac = banded_and_dense(y)
+    r0, state, x, result, cov, jac, sep = banded_and_dense(y)
+    np.testing.assert_array_equal(sep.frames, state.frames)
+    np.testing.assert_allclose(sep.prior, state.prior, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(sep.linv, state.linv, rtol=1e-9, atol=1e-12)
     assert list(r0) == ["frames", "prior"]  # the leaf order used for the dense J
     jac = np.asarray(jac).reshape(-1, num * 6)
     # the per-frame part of J is block-diagonal, the prior's part spans three frames

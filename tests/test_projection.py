@@ -10,6 +10,7 @@ import pytest
 
 import diffpose as dp
 from diffpose.estimate import Camera, linearise
+from diffpose.estimate._camera import retracted_residuals
 from diffpose.geometry.projection import (
     camera_entries,
     pinhole_entries,
@@ -90,6 +91,46 @@ def test_solver_kernel_is_the_projection(tilted_geometry):
     jac = jax.jacfwd(res)(jnp.zeros(6))  # (6, 2, 6)
     np.testing.assert_allclose(jnp.stack(lin.ju, -1), jac[:, 0], rtol=1e-7, atol=1e-9)
     np.testing.assert_allclose(jnp.stack(lin.jv, -1), jac[:, 1], rtol=1e-7, atol=1e-9)
+
+
+def test_retracted_residuals_derivatives_are_autodiffs(tilted_geometry):
+    """`retracted_residuals` (both solvers' residual) has a hand-written JVP: along `y` it is
+    the analytic Jacobian through the left Jacobian of the rotation increment, along its
+    arguments (pixels, markers, geometry) ordinary autodiff. Both, and the second derivatives
+    that implicit differentiation uses, equal autodiff of the plain formula, at an increment
+    far from zero."""
+    g = tilted_geometry
+    rng = np.random.default_rng(4)
+    markers = jnp.asarray(rng.uniform(-30, 30, (6, 3)))
+    start = dp.Pose.from_rotvec(jnp.array([0.2, -0.1, 0.3]),
+                                jnp.asarray(g.source_mm) + 700.0 * g.detector_normal)
+    pixels = jnp.asarray(rng.uniform(0, 700, (6, 2)))
+    w = jnp.linspace(0.5, 1.5, 6)
+    cam = Camera.from_geometry(g)
+    y = jnp.array([0.3, -0.2, 0.25, 2.0, -1.0, 3.0])
+
+    def plain(y, px, mk):
+        return (dp.project(g, start.retract(y).apply(mk)) - px) * w[:, None]
+
+    def custom(y, px, mk):
+        return retracted_residuals(y, (start, mk, px, w, cam))
+
+    np.testing.assert_allclose(custom(y, pixels, markers), plain(y, pixels, markers), atol=1e-9)
+    for arg in range(3):
+        np.testing.assert_allclose(jax.jacfwd(custom, arg)(y, pixels, markers),
+                                   jax.jacfwd(plain, arg)(y, pixels, markers),
+                                   rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(jax.jacrev(custom, arg)(y, pixels, markers),
+                                   jax.jacrev(plain, arg)(y, pixels, markers),
+                                   rtol=1e-7, atol=1e-9)
+
+    def cost(fn):
+        return lambda y, px: 0.5 * jnp.sum(fn(y, px, markers) ** 2)
+
+    np.testing.assert_allclose(jax.hessian(cost(custom))(y, pixels),
+                               jax.hessian(cost(plain))(y, pixels), rtol=1e-6, atol=1e-6)
+    mixed = lambda fn: jax.jacfwd(jax.grad(cost(fn)), 1)(y, pixels)  # noqa: E731
+    np.testing.assert_allclose(mixed(custom), mixed(plain), rtol=1e-7, atol=1e-9)
 
 
 @pytest.mark.parametrize("shape", [(7, 3), (2, 5, 3)])

@@ -38,16 +38,39 @@ def _probes(num_frames, colours, dtype):
     return jnp.stack(out)
 
 
-def band_from_jacobian(operator, num_frames, dtype):
-    """Blocks of J: per-frame rows `(T, m, 6)` and prior rows `(T-2, 3, 6, 6)`."""
+def _separable_probes(num_frames, dtype):
+    """`(9, T, 6)`: ones on frames of one colour in rotation coordinate `j` and translation
+    coordinate `j` together (colour-major)."""
+    t = jnp.arange(num_frames)
+    out = []
+    for c in range(3):
+        sel = (t % 3 == c).astype(dtype)
+        for d in range(3):
+            out.append(jnp.zeros((num_frames, 6), dtype).at[:, d].set(sel).at[:, 3 + d].set(sel))
+    return jnp.stack(out)
+
+
+def band_from_jacobian(operator, num_frames, dtype, separable=False):
+    """Blocks of J: per-frame rows `(T, m, 6)` and prior rows `(T-2, 3, 6, 6)`.
+
+    `separable`: the prior's rows 0-2 depend on coordinates 0-2 only and rows 3-5 on 3-5 only
+    (the smoother's prior: rotational accelerations depend on the rotation increments alone,
+    translational ones on the translations), so one probe carries a rotation and a
+    translation coordinate at once: 9 JVPs of the prior instead of 18."""
     # a frame's residuals depend on its own increment only: one probe per coordinate (all
     # frames at once) recovers their blocks; the prior rows need the 3 colours. Only the
     # part of the JVP that each uses is computed (the rest is dead code to XLA).
     frames = jax.vmap(lambda p: operator.mv(p)["frames"])(_probes(num_frames, 1, dtype))
     frames = jnp.moveaxis(frames, 0, -1)  # (T, m, 6)
-    probes = _probes(num_frames, 3, dtype)
-    pr = jax.vmap(lambda p: operator.mv(p)["prior"])(probes)
-    pr = pr.reshape(3, 6, num_frames - 2, 6)  # (colour, coord, K, 6)
+    if separable:
+        pr = jax.vmap(lambda p: operator.mv(p)["prior"])(_separable_probes(num_frames, dtype))
+        pr = pr.reshape(3, 3, num_frames - 2, 6)  # (colour, coord j, K, rows)
+        zero = jnp.zeros_like(pr[..., :3])
+        pr = jnp.concatenate([jnp.concatenate([pr[..., :3], zero], -1),   # rotation coords
+                              jnp.concatenate([zero, pr[..., 3:]], -1)], axis=1)
+    else:
+        pr = jax.vmap(lambda p: operator.mv(p)["prior"])(_probes(num_frames, 3, dtype))
+        pr = pr.reshape(3, 6, num_frames - 2, 6)  # (colour, coord, K, 6)
     k = jnp.arange(num_frames - 2)
     prior = jnp.stack(
         [jnp.moveaxis(pr[(k + j) % 3, :, k, :], 1, -1) for j in range(3)], axis=1
@@ -223,12 +246,14 @@ class BandedSequenceSolver(lx.AbstractLinearSolver):
     docstring). `num_frames` is static; the operator's input is `(T, 6)`."""
 
     num_frames: int = eqx.field(static=True)
+    separable: bool = eqx.field(static=True, default=False)  # see `band_from_jacobian`
 
     def init(self, operator, options):
         del options
         dtype = jax.tree_util.tree_leaves(operator.in_structure())[0].dtype
         if isinstance(operator.out_structure(), dict):
-            frames, prior = band_from_jacobian(operator, self.num_frames, dtype)
+            frames, prior = band_from_jacobian(operator, self.num_frames, dtype,
+                                               self.separable)
             return factor_least_squares(frames, prior, self.num_frames)
         b0, b1, b2 = _band_from_square(operator, self.num_frames, dtype)
         d, e, _ = _super_blocks(b0, b1, b2)

@@ -3,24 +3,26 @@
 Written for one frame; the solvers batch it with `jax.vmap`.
 
 Performance note: everything here is written as scalar-component arithmetic on `(n,)` arrays
-with sums over markers unrolled in Python (`usum`). XLA's CPU backend runs a reduction over a
-small axis roughly 20× slower than the same sum written as elementwise additions (measured:
-27 reductions of 8 × 10,000 values take 11 ms as `sum(axis=0)` and 0.6 ms unrolled), and tiny
-batched matrix products behave the same way. The maths is the ordinary pinhole model, taken
-from `diffpose.geometry.projection` (its component form); what is here is the pose's part.
+(XLA's CPU backend runs tiny batched matrix products several times slower than the same
+arithmetic written out), with each sum over markers one reduction (`usum`: written as `n - 1`
+additions of slices it tripled the traced graph and was no faster at 10,000 frames). The maths
+is the ordinary pinhole model, taken from `diffpose.geometry.projection` (its component form);
+what is here is the pose's part, and `retracted_residuals`, the residual both solvers minimise.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 
 from ..geometry import Pose, XrayGeometry
 from ..geometry.projection import camera_entries, pinhole_entries, pinhole_gradient_entries
-from ..geometry.so3 import rotation_entries
+from ..geometry.so3 import left_jacobian_apply, rotation_entries
 
 MIN_DEPTH_MM = 1e-3
 BEHIND_PENALTY_PX = 1e4
@@ -108,6 +110,48 @@ def linearise(pose: Pose, markers, pixels, weights, cam: Camera) -> Linearisatio
                 rb[0] * g[1] - rb[1] * g[0], g[0], g[1], g[2])
 
     return Linearisation(ru, rv, rows(gu), rows(gv), front)
+
+
+def _retracted_plain(y, args):
+    start, markers, pixels, weights, cam = args
+    return linearise(start.retract(y), markers, pixels, weights, cam).residuals()
+
+
+@jax.custom_jvp
+def retracted_residuals(y, args):
+    """Reprojection residuals `(n, 2)` at `start.retract(y)` for one frame, `args = (start,
+    markers, pixels, weights, cam)`: the residual the per-frame solve minimises, and the frame
+    part of the smoother's.
+
+    Its JVP uses the analytic Jacobian (`linearise`) instead of tracing forward-mode autodiff
+    through the projection, which makes each optimistix step several times cheaper; tangents
+    of `args` (pixels, markers, geometry: implicit differentiation) go through ordinary autodiff.
+    """
+    return _retracted_plain(y, args)
+
+
+@functools.partial(retracted_residuals.defjvp, symbolic_zeros=True)
+def retracted_residuals_jvp(primals, tangents):
+    y, args = primals
+    ty, targs = tangents
+    start, markers, pixels, weights, cam = args
+    lin = linearise(start.retract(y), markers, pixels, weights, cam)
+    out = lin.residuals()
+    t_out = jnp.zeros_like(out)
+    if not isinstance(ty, SymbolicZero):
+        d = jnp.concatenate([left_jacobian_apply(y[:3], ty[:3]), ty[3:]])
+        du = sum(lin.ju[a] * d[a] for a in range(6))
+        dv = sum(lin.jv[a] * d[a] for a in range(6))
+        t_out = t_out + jnp.stack([du, dv], axis=-1)
+    leaves = jax.tree_util.tree_leaves(targs, is_leaf=lambda x: isinstance(x, SymbolicZero))
+    if any(not isinstance(leaf, SymbolicZero) for leaf in leaves):
+        targs = jax.tree_util.tree_map(
+            lambda t: jnp.zeros(t.shape, t.dtype)  # pyright: ignore[reportArgumentType]
+            if isinstance(t, SymbolicZero) else t, targs,
+            is_leaf=lambda x: isinstance(x, SymbolicZero))
+        _, t_args = jax.jvp(lambda a: _retracted_plain(y, a), (args,), (targs,))
+        t_out = t_out + t_args
+    return out, t_out
 
 
 def _cholesky_factor(a):

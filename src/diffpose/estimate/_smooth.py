@@ -358,7 +358,7 @@ def _linear_model(base, markers, pixels, weights, cam, inv_sigma, times, frame, 
             real)
     res, jvp = jax.linearize(lambda v: _residuals(v, args), y)
     op = lx.FunctionLinearOperator(jvp, jax.eval_shape(lambda: y))
-    frames, prior = band_from_jacobian(op, y.shape[0], y.dtype)
+    frames, prior = band_from_jacobian(op, y.shape[0], y.dtype, separable=True)
     return frames, prior, res
 
 
@@ -384,7 +384,7 @@ def _model_solution(frames, prior, res, base, y_lin, sqrt_q, times, frame):
 def _smoothed_core(base, markers, pixels, weights, cam, inv_sigma, times, frame, sqrt_q, huber,
                    prior_huber, y0, usable, real, noise_model, max_steps, rtol, atol):
     num = pixels.shape[0]
-    solver_lin = BandedSequenceSolver(num)
+    solver_lin = BandedSequenceSolver(num, separable=True)  # the prior: `_prior_residuals`
     solver = optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=solver_lin)
     args = (base, markers, pixels, weights, cam, inv_sigma, times, frame, sqrt_q, huber,
             prior_huber, real)

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from ..geometry import Pose
 from ..geometry import so3 as _so3
-from ._camera import linearise
+from ._camera import retracted_residuals
 
 
 def _world_rotvec_increments(q_from, q_to):
@@ -67,9 +67,12 @@ def _prior_residuals(poses: Pose, times, frame, sqrt_q, prior_huber=None):
     return _huber_scale(acc_det / (jnp.sqrt(hbar)[:, None] * sqrt_q), prior_huber)
 
 
-def _frame_residuals(poses: Pose, markers, pixels, weights, cam, inv_sigma, huber):
-    def one(p, px, w):
-        r = linearise(p, markers, px, w, cam).residuals() * inv_sigma
+def _frame_residuals(y, base: Pose, markers, pixels, weights, cam, inv_sigma, huber):
+    """Every frame's reprojection residuals over σ at `base.retract(y)`, `(T, 2n)`. Through
+    `retracted_residuals`, whose JVP is the analytic Jacobian: the banded solver's 6 probes of
+    the frame blocks cost a product each, not forward-mode autodiff through the projection."""
+    def one(y_t, b, px, w):
+        r = retracted_residuals(y_t, (b, markers, px, w, cam)) * inv_sigma
         if huber is not None:
             s2 = jnp.sum(r**2, axis=-1, keepdims=True)
             big = s2 > huber**2
@@ -79,14 +82,14 @@ def _frame_residuals(poses: Pose, markers, pixels, weights, cam, inv_sigma, hube
                           r)
         return r.reshape(-1)
 
-    return jax.vmap(one)(poses, pixels, weights)
+    return jax.vmap(one)(y, base, pixels, weights)
 
 
 def _residuals(y, args):
     (base, markers, pixels, weights, cam, inv_sigma, times, frame, sqrt_q, huber, prior_huber,
      real) = args
     poses = base.retract(y)
-    frames = _frame_residuals(poses, markers, pixels, weights, cam, inv_sigma, huber)
+    frames = _frame_residuals(y, base, markers, pixels, weights, cam, inv_sigma, huber)
     # Frames that only pad the sequence to its compile bucket are pinned to their base pose
     # (a unit residual on y) and left out of the prior. Left to follow the prior's
     # extrapolation, a tail of a few hundred marker-less frames under a stiff prior made the

@@ -17,7 +17,6 @@ A batch is one `jax.vmap` inside one `eqx.filter_jit`: it compiles once per inpu
 
 from __future__ import annotations
 
-import functools
 from typing import Any
 
 import equinox as eqx
@@ -27,15 +26,14 @@ import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 import optimistix as optx
-from jax.custom_derivatives import SymbolicZero
 
 from ..geometry import Pose, RigidBody, XrayGeometry
 from ..geometry.projection import pinhole_entries
-from ..geometry.so3 import left_jacobian_apply
 from ._camera import (
     Camera,
     gauss_newton,
     linearise,
+    retracted_residuals,
     spd_inverse_lists,
     usum,
 )
@@ -79,46 +77,6 @@ GN_ABS_TOL_PX2 = 1e-20
 """... or below this many px² (noise-free data, where the noise level is ~0)."""
 GN_REL_TOL_F32, GN_ABS_TOL_PX2_F32 = 1e-4, 1e-8
 """The same in float32 (the pose within 1e-2 of its SD), as `default_solver`'s 1e-4."""
-
-
-def _residual_plain(y, args):
-    start, markers, pixels, weights, cam = args
-    return linearise(start.retract(y), markers, pixels, weights, cam).residuals()
-
-
-@jax.custom_jvp
-def _optx_residual(y, args):
-    """The residual optimistix minimises: reprojection residuals at `start.retract(y)`.
-
-    Its JVP uses the analytic Jacobian (`linearise`) instead of tracing forward-mode autodiff
-    through the projection, which makes each optimistix step several times cheaper; tangents
-    of `args` (pixels, markers, geometry: implicit differentiation) go through ordinary autodiff.
-    """
-    return _residual_plain(y, args)
-
-
-@functools.partial(_optx_residual.defjvp, symbolic_zeros=True)
-def _optx_residual_jvp(primals, tangents):
-    y, args = primals
-    ty, targs = tangents
-    start, markers, pixels, weights, cam = args
-    lin = linearise(start.retract(y), markers, pixels, weights, cam)
-    out = lin.residuals()
-    t_out = jnp.zeros_like(out)
-    if not isinstance(ty, SymbolicZero):
-        d = jnp.concatenate([left_jacobian_apply(y[:3], ty[:3]), ty[3:]])
-        du = sum(lin.ju[a] * d[a] for a in range(6))
-        dv = sum(lin.jv[a] * d[a] for a in range(6))
-        t_out = t_out + jnp.stack([du, dv], axis=-1)
-    leaves = jax.tree_util.tree_leaves(targs, is_leaf=lambda x: isinstance(x, SymbolicZero))
-    if any(not isinstance(leaf, SymbolicZero) for leaf in leaves):
-        targs = jax.tree_util.tree_map(
-            lambda t: jnp.zeros(t.shape, t.dtype)  # pyright: ignore[reportArgumentType]
-            if isinstance(t, SymbolicZero) else t, targs,
-            is_leaf=lambda x: isinstance(x, SymbolicZero))
-        _, t_args = jax.jvp(lambda a: _residual_plain(y, a), (args,), (targs,))
-        t_out = t_out + t_args
-    return out, t_out
 
 
 def _canonical_pixels(markers, cam: Camera):
@@ -188,7 +146,7 @@ def _frame_optimistix(markers, axes, pixels, visible, init, cam, solver, max_ste
     start = jax.lax.stop_gradient(hposes[k])
     y0 = jnp.zeros(6, markers.dtype)
     sol = optx.least_squares(
-        _optx_residual, solver, y0, args=(start, markers, px, w, cam),
+        retracted_residuals, solver, y0, args=(start, markers, px, w, cam),
         max_steps=max_steps, throw=False,
     )
     pose = start.retract(sol.value)
