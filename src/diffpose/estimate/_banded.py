@@ -5,10 +5,11 @@ frame) and residuals `{"frames": (T, m), "prior": (T-2, 6)}`: frame `t`'s reproj
 depend on `y[t]` only, prior residual `k` on `y[k], y[k+1], y[k+2]`. So the Jacobian has at most
 three non-zero blocks per row block and columns of frames `t ≡ c (mod 3)` never share a row:
 6 JVPs recover the frame blocks and 18 coloured JVPs of the prior part (`J @ P_c`, one per
-colour and coordinate) the prior blocks. The normal matrix `JᵀJ` is then block-pentadiagonal
-(half-bandwidth 2 frames) and is factorised as a block-tridiagonal matrix of super-blocks of
-`SUPER` = 2 frames (12 × 12; 4 frames of 24 × 24 took as long) by a `lax.scan` — linear time
-and memory, no dense `6T × 6T` matrix anywhere.
+colour and coordinate; 9 for a separable prior, `band_from_jacobian`) the prior blocks. The
+normal matrix `JᵀJ` is then block-pentadiagonal (half-bandwidth 2 frames) and is factorised as
+a block-tridiagonal matrix of super-blocks of `SUPER` = 2 frames (12 × 12; 4 frames of 24 × 24
+took as long) by a `lax.scan`, which keeps the inverses of the diagonal factors for the solves
+and the selected inversion — linear time and memory, no dense `6T × 6T` matrix anywhere.
 
 The same solver handles the square symmetric operator that optimistix' implicit adjoint hands
 it (the Hessian of the least-squares cost, same band): there 30 probes with colours `t mod 5`

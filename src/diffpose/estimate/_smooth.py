@@ -12,7 +12,7 @@ or an interpolation across frames without one): `pose_t = B_t.retract(y_t)`. Res
   for uneven sampling.
 
 The problem is solved by optimistix Gauss–Newton whose linear solver (`_banded.py`) recovers
-the block-banded Jacobian from 6 + 18 coloured JVPs and factorises the normal equations in O(T).
+the block-banded Jacobian from 6 + 9 coloured JVPs and factorises the normal equations in O(T).
 The marginal covariance of every frame's pose comes from the same factor (selected
 inversion), so frames bridged across a gap get an honestly growing uncertainty.
 """
