@@ -90,6 +90,12 @@ def test_least_squares_and_marginals_match_dense(num):
     sol = eqx.filter_jit(lx.linear_solve)(op, vec, _banded.BandedSequenceSolver(num))
     np.testing.assert_allclose(sol.value, expect, rtol=1e-9, atol=1e-11)
 
+    # several right-hand sides in parameter space at once (the smoother's noise probes)
+    rhs = rng.normal(size=(3, num, 6))
+    many = _banded.BandedSequenceSolver(num).solve_normal_many(state, jnp.asarray(rhs))
+    want = np.einsum("ij,kj->ki", normal_inv, rhs.reshape(3, -1)).reshape(3, num, 6)
+    np.testing.assert_allclose(many, want, rtol=1e-8, atol=1e-10 * np.abs(want).max())
+
 
 @pytest.mark.parametrize("num", [7])
 def test_square_spd_operator_matches_dense(num):

@@ -157,6 +157,13 @@ def _super_blocks(b0, b1, b2):
     return d, e, pad
 
 
+def _mm(a, b):
+    """`a @ b` of two small matrices as a broadcast product summed over the inner axis: inside
+    a `lax.scan` step XLA's CPU backend runs this about twice as fast as a dot (the selected
+    inversion 15 vs 8 ms at 10,240 frames)."""
+    return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
+
+
 def block_tridiagonal_cholesky(d, e):
     """`L` of `A = L Lᵀ` for block-tridiagonal SPD `A` (diagonal `d`, super-diagonal `e`).
 
@@ -167,7 +174,7 @@ def block_tridiagonal_cholesky(d, e):
     def scan_fn(carry, inputs):
         c_prev = carry
         d_s, e_s = inputs
-        lower = jnp.linalg.cholesky(d_s - c_prev @ c_prev.T)
+        lower = jnp.linalg.cholesky(d_s - _mm(c_prev, c_prev.T))
         # next sub-diagonal block: C_{s+1} = E_sᵀ L_s^{-T}
         c_next = jax.scipy.linalg.solve_triangular(lower, e_s, lower=True).T
         return c_next, (lower, c_prev)
@@ -207,6 +214,34 @@ def block_tridiagonal_solve(linv, cs, rhs):
     return xs
 
 
+def block_tridiagonal_solve_many(linv, cs, rhs):
+    """`block_tridiagonal_solve` for `K` right-hand sides at once, `rhs (S, K, n)`: the
+    matrix-vector products as broadcast products summed (10 ms for 8 at 10,240 frames, against
+    26 ms for the `vmap` of the single solve)."""
+
+    def apply(m, v):  # (K, n): m @ v for each row v
+        return jnp.sum(m[None] * v[:, None, :], axis=-1)
+
+    def apply_t(m, v):  # (K, n): mᵀ @ v
+        return jnp.sum(m[None] * v[:, :, None], axis=1)
+
+    def fwd(y_prev, inputs):
+        li, c, b = inputs
+        y = apply(li, b - apply(c, y_prev))
+        return y, y
+
+    _, ys = jax.lax.scan(fwd, jnp.zeros_like(rhs[0]), (linv, cs, rhs))
+    c_next = jnp.concatenate([cs[1:], jnp.zeros_like(cs[:1])])
+
+    def bwd(x_next, inputs):
+        li, c_n, y = inputs
+        x = apply_t(li, y - apply_t(c_n, x_next))
+        return x, x
+
+    _, xs = jax.lax.scan(bwd, jnp.zeros_like(rhs[0]), (linv, c_next, ys), reverse=True)
+    return xs
+
+
 def block_tridiagonal_marginals(linv, cs):
     """Diagonal blocks `(S, n, n)` of `A⁻¹` from its factor (`L_s⁻¹`, `C_s`), by the backward
     recursion `Σ_s = L_s^{-T} (I + C_{s+1}ᵀ Σ_{s+1} C_{s+1}) L_s^{-1}` (selected inversion),
@@ -218,7 +253,7 @@ def block_tridiagonal_marginals(linv, cs):
 
     def bwd(sigma_next, inputs):
         own_s, m_s = inputs
-        sigma = own_s + m_s.T @ sigma_next @ m_s
+        sigma = own_s + _mm(m_s.T, _mm(sigma_next, m_s))
         sigma = 0.5 * (sigma + sigma.T)
         return sigma, sigma
 
@@ -284,6 +319,17 @@ class BandedSequenceSolver(lx.AbstractLinearSolver):
         pad = s * SUPER - t
         rhs = jnp.concatenate([rhs, jnp.zeros((pad, 6), rhs.dtype)]).reshape(s, 6 * SUPER)
         return block_tridiagonal_solve(state.linv, state.cs, rhs).reshape(-1, 6)[:t]
+
+    def solve_normal_many(self, state: BandedState, rhs):
+        """`(JᵀJ)⁻¹` applied to `K` right-hand sides `(K, T, 6)` in parameter space."""
+        t = self.num_frames
+        k = rhs.shape[0]
+        s = state.linv.shape[0]
+        pad = s * SUPER - t
+        rhs = jnp.concatenate([rhs, jnp.zeros((k, pad, 6), rhs.dtype)], axis=1)
+        rhs = jnp.moveaxis(rhs.reshape(k, s, 6 * SUPER), 1, 0)  # (S, K, n)
+        x = block_tridiagonal_solve_many(state.linv, state.cs, rhs)
+        return jnp.moveaxis(x, 0, 1).reshape(k, s * SUPER, 6)[:, :t]
 
     def transpose(self, state, options):
         if state.frames is not None:

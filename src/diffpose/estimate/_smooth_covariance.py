@@ -298,7 +298,7 @@ def _noise_probes(solver, state, usable, real, frame, noise_model):
     # frame instead of one per residual; the time correlation is carried by ξ, exact while the
     # Jacobian changes little over the correlation time)
     g_det = jnp.where(measured[None, :, None], jnp.einsum("tij,ktj->kti", chol, xi), 0.0)
-    x = jax.vmap(lambda r: solver.solve_normal(state, r @ big))(g_det)  # world axes
+    x = solver.solve_normal_many(state, g_det @ big)  # world axes
     e_det = jnp.moveaxis(jax.scipy.linalg.cho_solve((chol, True), jnp.moveaxis(g_det, 0, -1)),
                          -1, 0)
     e_det = jnp.where(measured[None, :, None], e_det, 0.0)
