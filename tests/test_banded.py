@@ -193,6 +193,20 @@ def test_real_smoothed_linearisation(body, tilted_geometry):
     np.testing.assert_array_equal(sep.frames, state.frames)
     np.testing.assert_allclose(sep.prior, state.prior, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(sep.linv, state.linv, rtol=1e-9, atol=1e-12)
+    # also under the robust prior (pseudo-Huber per acceleration component: still separable)
+    robust = args[:10] + (jnp.full((6,), 0.5),) + args[11:]
+
+    @jax.jit
+    def both_bands(v):
+        _, jvp = jax.linearize(lambda u: _smooth_residuals._residuals(u, robust), v)
+        op = lx.FunctionLinearOperator(jvp, jax.ShapeDtypeStruct((num, 6), F64))
+        return (_banded.band_from_jacobian(op, num, F64),
+                _banded.band_from_jacobian(op, num, F64, separable=True))
+
+    (f_full, p_full), (f_sep, p_sep) = both_bands(y)
+    assert float(jnp.max(jnp.abs(p_full - state.prior))) > 1e-6  # the loss changed the rows
+    np.testing.assert_array_equal(f_sep, f_full)
+    np.testing.assert_allclose(p_sep, p_full, rtol=1e-12, atol=1e-15)
     assert list(r0) == ["frames", "prior"]  # the leaf order used for the dense J
     jac = np.asarray(jac).reshape(-1, num * 6)
     # the per-frame part of J is block-diagonal, the prior's part spans three frames
