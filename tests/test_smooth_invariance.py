@@ -203,6 +203,56 @@ def test_pixel_dtypes_are_promoted(chewing, dtype):
     assert np.sqrt(np.mean(err[:, 3:5] ** 2)) < 0.1
 
 
+_FLOAT32_SCRIPT = """
+import sys
+import numpy as np
+import jax
+import diffpose as dp
+assert not jax.config.jax_enable_x64
+seq = dp.simulate.knee_flexion_sequence(sigma_px=0.15, seed=0, cycles=4)
+body = seq.femur.subset(range(6))
+px = np.asarray(seq.femur_px[:, :6])
+fit = dp.solve_smoothed(body, px, seq.geometry, times_s=seq.times_s)
+np.savez(sys.argv[1], t=np.asarray(fit.pose.translation_mm), status=np.asarray(fit.status),
+         dtype=str(fit.pose.translation_mm.dtype), cov=np.asarray(fit.covariance))
+"""
+
+
+def test_float32_smoothing_converges(tmp_path):
+    """With JAX's x64 off (`DIFFPOSE_NO_X64=1`, run in a subprocess with the suite's XLA flags)
+    the joint solve converges and smooths as well as in float64. Before, every frame came back
+    NOT_CONVERGED: float32 could not factorise a normal matrix whose diagonal spans ~10⁷ (now
+    scaled to a unit diagonal), the rounding of poses ~700 mm from the source made each step's
+    prior accelerations jitter beyond any tolerance (now `Δbase + Δy`; float32 tolerance
+    1e-2), and the strength search trusted likelihoods of grid points that had lost every
+    digit (out-of-plane prior 800× too stiff; now 1000 ulp)."""
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "f32.npz"
+    env = dict(os.environ, DIFFPOSE_NO_X64="1", JAX_ENABLE_X64="0")
+    run = subprocess.run([sys.executable, "-c", _FLOAT32_SCRIPT, str(out)], env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    got = np.load(out)
+    assert str(got["dtype"]) == "float32"
+    assert np.all(np.isin(got["status"], [dp.Status.OK, dp.Status.INTERPOLATED]))
+    assert np.all(np.isfinite(got["cov"]))
+    seq = dp.simulate.knee_flexion_sequence(sigma_px=0.15, seed=0, cycles=4)
+    body, px = seq.femur.subset(range(6)), np.asarray(seq.femur_px[:, :6])
+    per = dp.solve_sequence(body, px, seq.geometry)
+    ref = dp.solve_smoothed(body, px, seq.geometry, times_s=seq.times_s, init=per)
+    true = np.asarray(seq.femur_pose.translation_mm)  # world axes = detector axes here
+
+    def rmse(t):
+        return np.sqrt(np.mean((np.asarray(t) - true) ** 2, axis=0))
+
+    f32, f64, raw = rmse(got["t"]), rmse(ref.pose.translation_mm), rmse(per.pose.translation_mm)
+    assert np.all(f32 <= 1.2 * f64), (f32, f64)
+    assert f32[2] < 0.5 * raw[2], (f32, raw)  # out of plane: smoothing helps
+
+
 def test_bad_input_names_the_argument(chewing):
     case, px, per = chewing
     g, b, t = case.geometry, case.body, case.times_s

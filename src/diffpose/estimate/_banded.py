@@ -262,19 +262,42 @@ def block_tridiagonal_marginals(linv, cs):
 
 
 class BandedState(eqx.Module):
-    linv: jnp.ndarray  # L_s⁻¹ of the factor's diagonal blocks (`inverse_lowers`)
+    linv: jnp.ndarray  # L_s⁻¹ of the scaled matrix's diagonal factors (`inverse_lowers`)
     cs: jnp.ndarray
+    scale: jnp.ndarray  # (T, 6): the factor is of diag(scale) A diag(scale) (`_unit_diagonal`)
     frames: jnp.ndarray | None
     prior: jnp.ndarray | None
+
+
+def _unit_diagonal(b0, b1, b2):
+    """The band of `D^{-1/2} A D^{-1/2}` (`D` = diag A) and `D^{-1/2}` `(T, 6)`.
+
+    The unknowns mix radians and millimetres, well and badly measured directions: the
+    diagonal of `JᵀJ` spans ~10⁷ (in-plane rotation against out-of-plane translation), which
+    float32 cannot factorise (with JAX's x64 off every smoothed frame came back NOT_CONVERGED:
+    Gauss–Newton steps of 0.02-0.04 that never shrank). Scaled to a unit diagonal, only the
+    correlations between the unknowns are left for the Cholesky factor; in float64 the results
+    are the same to rounding. A non-positive diagonal entry keeps scale 1 (its pivot fails)."""
+    diag = jnp.diagonal(b0, axis1=1, axis2=2)
+    s = jnp.where(diag > 0, 1.0 / jnp.sqrt(jnp.where(diag > 0, diag, 1.0)), 1.0)
+    one = jnp.ones((2, 6), s.dtype)
+    s1 = jnp.concatenate([s[1:], one[:1]])  # s[t + 1]
+    s2 = jnp.concatenate([s[2:], one])  # s[t + 2]
+    return (s[:, :, None] * b0 * s[:, None, :], s[:, :, None] * b1 * s1[:, None, :],
+            s[:, :, None] * b2 * s2[:, None, :]), s
+
+
+def _factor_band(b0, b1, b2, frames=None, prior=None) -> BandedState:
+    (b0, b1, b2), scale = _unit_diagonal(b0, b1, b2)
+    d, e, _ = _super_blocks(b0, b1, b2)
+    lowers, cs = block_tridiagonal_cholesky(d, e)
+    return BandedState(inverse_lowers(lowers), cs, scale, frames, prior)
 
 
 def factor_least_squares(frames, prior, num_frames) -> BandedState:
     """Factor `JᵀJ` of a Jacobian given by its blocks (`frames (T, m, 6)`, `prior
     (T-2, 3, 6, 6)`, as `band_from_jacobian` returns them)."""
-    b0, b1, b2 = _normal_band(frames, prior, num_frames)
-    d, e, _ = _super_blocks(b0, b1, b2)
-    lowers, cs = block_tridiagonal_cholesky(d, e)
-    return BandedState(inverse_lowers(lowers), cs, frames, prior)
+    return _factor_band(*_normal_band(frames, prior, num_frames), frames, prior)
 
 
 class BandedSequenceSolver(lx.AbstractLinearSolver):
@@ -291,10 +314,7 @@ class BandedSequenceSolver(lx.AbstractLinearSolver):
             frames, prior = band_from_jacobian(operator, self.num_frames, dtype,
                                                self.separable)
             return factor_least_squares(frames, prior, self.num_frames)
-        b0, b1, b2 = _band_from_square(operator, self.num_frames, dtype)
-        d, e, _ = _super_blocks(b0, b1, b2)
-        lowers, cs = block_tridiagonal_cholesky(d, e)
-        return BandedState(inverse_lowers(lowers), cs, None, None)
+        return _factor_band(*_band_from_square(operator, self.num_frames, dtype))
 
     def compute(self, state: BandedState, vector, options):
         del options
@@ -317,8 +337,10 @@ class BandedSequenceSolver(lx.AbstractLinearSolver):
         t = self.num_frames
         s = state.linv.shape[0]
         pad = s * SUPER - t
+        rhs = rhs * state.scale
         rhs = jnp.concatenate([rhs, jnp.zeros((pad, 6), rhs.dtype)]).reshape(s, 6 * SUPER)
-        return block_tridiagonal_solve(state.linv, state.cs, rhs).reshape(-1, 6)[:t]
+        x = block_tridiagonal_solve(state.linv, state.cs, rhs).reshape(-1, 6)[:t]
+        return x * state.scale
 
     def solve_normal_many(self, state: BandedState, rhs):
         """`(JᵀJ)⁻¹` applied to `K` right-hand sides `(K, T, 6)` in parameter space."""
@@ -326,10 +348,10 @@ class BandedSequenceSolver(lx.AbstractLinearSolver):
         k = rhs.shape[0]
         s = state.linv.shape[0]
         pad = s * SUPER - t
-        rhs = jnp.concatenate([rhs, jnp.zeros((k, pad, 6), rhs.dtype)], axis=1)
+        rhs = jnp.concatenate([rhs * state.scale, jnp.zeros((k, pad, 6), rhs.dtype)], axis=1)
         rhs = jnp.moveaxis(rhs.reshape(k, s, 6 * SUPER), 1, 0)  # (S, K, n)
         x = block_tridiagonal_solve_many(state.linv, state.cs, rhs)
-        return jnp.moveaxis(x, 0, 1).reshape(k, s * SUPER, 6)[:, :t]
+        return jnp.moveaxis(x, 0, 1).reshape(k, s * SUPER, 6)[:, :t] * state.scale
 
     def transpose(self, state, options):
         if state.frames is not None:
@@ -348,4 +370,5 @@ class BandedSequenceSolver(lx.AbstractLinearSolver):
         s = sig.shape[0]
         blocks = jnp.stack([sig[:, 6 * a:6 * a + 6, 6 * a:6 * a + 6] for a in range(SUPER)],
                            axis=1)
-        return blocks.reshape(s * SUPER, 6, 6)[: self.num_frames]
+        blocks = blocks.reshape(s * SUPER, 6, 6)[: self.num_frames]
+        return state.scale[:, :, None] * blocks * state.scale[:, None, :]

@@ -66,7 +66,7 @@ _MIN_PRIOR_GAIN = 2.0
 def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None, times_s=None,
                    smoothing=None, sigma_px=None, init=None, huber=None, prior_huber="auto",
                    correlated_noise: bool = True, max_steps: int = 30,
-                   rtol: float = 1e-6, atol: float = 1e-6):
+                   rtol: float | None = None, atol: float | None = None):
     """Solve all poses of a sequence jointly: reprojection residuals plus a motion prior.
 
     Arguments:
@@ -98,7 +98,12 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
         correlated_noise: let the covariances carry centroid errors that are correlated in
             time (a share of the noise and its correlation fitted to the autocorrelation of
             the per-frame residuals, `_noise_model`); `False` treats the noise as white.
-        max_steps, rtol, atol: optimistix Gauss–Newton settings.
+        max_steps, rtol, atol: optimistix Gauss–Newton settings: the solve stops once no
+            increment and no whitened residual changed in the last step by more than
+            `atol + rtol × |its value|`. Default 1e-6 in float64; 1e-2 in float32 (JAX's x64
+            off), where the rounding of poses ~700 mm from the source alone moves whitened
+            residuals by several 1e-3 from step to step (a 1% of σ change is still far below
+            the noise).
 
     With `smoothing=None` each DOF's strength is first chosen by maximum marginal likelihood of
     the per-frame poses, then relaxed (× 10, up to 6 times) while the per-frame poses scatter
@@ -154,6 +159,16 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
                                             and np.all(np.asarray(prior_huber) > 0)):
             raise ValueError("prior_huber must be 'auto', None or a positive number (in units "
                              f"of the prior's SD); got {prior_huber!r}.")
+    default_tol = 1e-6 if jnp.dtype(dtype) == jnp.float64 else 1e-2
+    tols = []
+    for name, tol in (("rtol", rtol), ("atol", atol)):
+        if tol is None:
+            tol = default_tol
+        elif not (isinstance(tol, (int, float, np.floating, np.integer))
+                  and np.isfinite(tol) and tol > 0):
+            raise ValueError(f"{name} must be a positive number; got {tol!r}.")
+        tols.append(float(tol))
+    rtol_f, atol_f = tols
     if sigma_px is not None and not (np.isfinite(sigma_px) and sigma_px > 0):
         raise ValueError(f"sigma_px must be positive and finite; got {sigma_px!r}.")
     if isinstance(px, jax.core.Tracer) and (init is None or q_user is None):
@@ -264,7 +279,7 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
                  jnp.sqrt(jnp.asarray(q_tau, dtype)), huber_j)
     noise_model = _noise_model(init, usable, correlated_noise)
     settings = (jnp.asarray(usable_p), real, jnp.asarray(noise_model, dtype), int(max_steps),
-                float(rtol), float(atol))
+                rtol_f, atol_f)
     no_huber = jnp.full((6,), jnp.inf, dtype)
     # c = inf makes the pseudo-Huber loss exactly quadratic; passing an array in every pass
     # keeps one compiled executable for all of them
@@ -375,7 +390,7 @@ def _model_solution(frames, prior, res, base, y_lin, sqrt_q, times, frame):
     y = y_lin - step
     cov = _tangent_covariance(y, solver.marginal_covariances(state))
     poses = base.retract(y)
-    acc = _prior_residuals(poses, times, frame, sqrt_q)
+    acc = _prior_residuals(base, y, times, frame, sqrt_q)
     ok = (result == lx.RESULTS.successful) & jnp.all(jnp.isfinite(cov))
     return y, poses, cov, acc, ok
 

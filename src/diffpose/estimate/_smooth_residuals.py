@@ -56,12 +56,18 @@ def _huber_scale(r, c):
     return _newton_huber(r, jnp.broadcast_to(c, r.shape))
 
 
-def _prior_residuals(poses: Pose, times, frame, sqrt_q, prior_huber=None):
+def _prior_residuals(base: Pose, y, times, frame, sqrt_q, prior_huber=None):
+    """The prior's normalised accelerations `(T-2, 6)` of the poses `base.retract(y)`.
+
+    The translations' differences are taken as `Δbase + Δy`, not as differences of the
+    retracted translations: those are ~700 mm from the source, and in float32 their rounding
+    (~6e-5 mm) made the out-of-plane accelerations jitter by several hundredths of the prior's
+    SD from one Gauss–Newton step to the next, so that the solve never met its tolerance."""
     h = jnp.diff(times)
     hbar = 0.5 * (h[:-1] + h[1:])
-    omega = _world_rotvec_increments(poses.quaternion_wxyz[:-1], poses.quaternion_wxyz[1:]) \
-        / h[:, None]
-    vel = jnp.diff(poses.translation_mm, axis=0) / h[:, None]
+    quats = base.retract(y).quaternion_wxyz
+    omega = _world_rotvec_increments(quats[:-1], quats[1:]) / h[:, None]
+    vel = (jnp.diff(base.translation_mm, axis=0) + jnp.diff(y[:, 3:], axis=0)) / h[:, None]
     acc = jnp.concatenate([jnp.diff(omega, axis=0), jnp.diff(vel, axis=0)], axis=-1)
     acc_det = jnp.concatenate([acc[:, :3] @ frame.T, acc[:, 3:] @ frame.T], axis=-1)
     return _huber_scale(acc_det / (jnp.sqrt(hbar)[:, None] * sqrt_q), prior_huber)
@@ -88,7 +94,6 @@ def _frame_residuals(y, base: Pose, markers, pixels, weights, cam, inv_sigma, hu
 def _residuals(y, args):
     (base, markers, pixels, weights, cam, inv_sigma, times, frame, sqrt_q, huber, prior_huber,
      real) = args
-    poses = base.retract(y)
     frames = _frame_residuals(y, base, markers, pixels, weights, cam, inv_sigma, huber)
     # Frames that only pad the sequence to its compile bucket are pinned to their base pose
     # (a unit residual on y) and left out of the prior. Left to follow the prior's
@@ -96,7 +101,7 @@ def _residuals(y, args):
     # last super-block of the banded Cholesky lose every digit (a 10,000-frame knee: all
     # frames NOT_CONVERGED, "singular").
     pad = (1.0 - real.astype(y.dtype))[:, None]
-    prior = _prior_residuals(poses, times, frame, sqrt_q, prior_huber)
+    prior = _prior_residuals(base, y, times, frame, sqrt_q, prior_huber)
     return {
         "frames": jnp.concatenate([frames, pad * y], axis=-1),
         "prior": prior * real[2:, None].astype(y.dtype),

@@ -53,6 +53,7 @@ def _pentadiagonal_bands(coef, hbar, num):
 def _loglik(a0, a1, a2, r, z, q):
     """Restricted log-likelihood for a batch: `r, z (B, T)`, `q (B,)`."""
     b = r * z
+    lost_tol = max(1e-9, 1e3 * float(jnp.finfo(z.dtype).eps))
     diag = r + a0[None] / q[:, None]
     off1 = jnp.pad(a1, (1, 0))[None] / q[:, None]  # off1[t] = A[t, t-1]
     off2 = jnp.pad(a2, (2, 0))[None] / q[:, None]  # off2[t] = A[t, t-2]
@@ -64,8 +65,10 @@ def _loglik(a0, a1, a2, r, z, q):
         l1 = (o1 - l2 * l1_1) / l0_1
         pivot = d - l1**2 - l2**2
         # a pivot that lost (almost) all its digits to cancellation: the grid point is too stiff
-        # for float64 and is discarded rather than trusted
-        lost = pivot <= 1e-9 * jnp.abs(d)
+        # for the dtype and is discarded rather than trusted (9 of float64's 16 digits; in
+        # float32, 1000 ulp: at 1e-9 it detected nothing and the likelihood of stiff grid
+        # points, all rounding, chose an out-of-plane prior 800x too stiff)
+        lost = pivot <= lost_tol * jnp.abs(d)
         l0 = jnp.sqrt(jnp.maximum(pivot, 1e-300))
         w = (bt - l1 * w_1 - l2 * w_2) / l0
         return (l0, l0_1, l1, w, w_1), (jnp.log(l0), w, lost)
