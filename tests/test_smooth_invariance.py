@@ -268,6 +268,9 @@ def test_bad_input_names_the_argument(chewing):
         dp.solve_smoothed(b, px, g, times_s="0.004")
     with pytest.raises(ValueError, match="at least 3 frames"):
         dp.solve_smoothed(b, px[:2], g, times_s=t[:2])
+    for name, bad in (("rtol", -1e-6), ("atol", float("nan"))):
+        with pytest.raises(ValueError, match=name):
+            dp.solve_smoothed(b, px, g, times_s=t, **{name: bad})
     with pytest.raises(ValueError, match="no frame has a usable pose"):
         dp.solve_smoothed(b, px, g, mask=np.zeros(px.shape[:2], bool), times_s=t)
     three = px.copy()

@@ -194,30 +194,11 @@ def inverse_lowers(lowers):
         lowers)
 
 
-def block_tridiagonal_solve(linv, cs, rhs):
-    """Solve `L Lᵀ x = rhs` with `rhs (S, n)`, given `L_s⁻¹` (`inverse_lowers`) and `C_s`."""
-
-    def fwd(y_prev, inputs):
-        li, c, b = inputs
-        y = li @ (b - c @ y_prev)
-        return y, y
-
-    _, ys = jax.lax.scan(fwd, jnp.zeros_like(rhs[0]), (linv, cs, rhs))
-    c_next = jnp.concatenate([cs[1:], jnp.zeros_like(cs[:1])])
-
-    def bwd(x_next, inputs):
-        li, c_n, y = inputs
-        x = li.T @ (y - c_n.T @ x_next)
-        return x, x
-
-    _, xs = jax.lax.scan(bwd, jnp.zeros_like(rhs[0]), (linv, c_next, ys), reverse=True)
-    return xs
-
-
 def block_tridiagonal_solve_many(linv, cs, rhs):
-    """`block_tridiagonal_solve` for `K` right-hand sides at once, `rhs (S, K, n)`: the
-    matrix-vector products as broadcast products summed (10 ms for 8 at 10,240 frames, against
-    26 ms for the `vmap` of the single solve)."""
+    """Solve `L Lᵀ x = rhs` for `K` right-hand sides at once, `rhs (S, K, n)`, given `L_s⁻¹`
+    (`inverse_lowers`) and `C_s`: the matrix-vector products as broadcast products summed
+    (10 ms for 8 at 10,240 frames, against 26 ms for the `vmap` of a one-vector solve; one
+    vector 4.2 ms, against 3.8 ms written with dots)."""
 
     def apply(m, v):  # (K, n): m @ v for each row v
         return jnp.sum(m[None] * v[:, None, :], axis=-1)
@@ -334,13 +315,7 @@ class BandedSequenceSolver(lx.AbstractLinearSolver):
 
     def solve_normal(self, state: BandedState, rhs):
         """`(JᵀJ)⁻¹ rhs` for a right-hand side `(T, 6)` already in parameter space."""
-        t = self.num_frames
-        s = state.linv.shape[0]
-        pad = s * SUPER - t
-        rhs = rhs * state.scale
-        rhs = jnp.concatenate([rhs, jnp.zeros((pad, 6), rhs.dtype)]).reshape(s, 6 * SUPER)
-        x = block_tridiagonal_solve(state.linv, state.cs, rhs).reshape(-1, 6)[:t]
-        return x * state.scale
+        return self.solve_normal_many(state, rhs[None])[0]
 
     def solve_normal_many(self, state: BandedState, rhs):
         """`(JᵀJ)⁻¹` applied to `K` right-hand sides `(K, T, 6)` in parameter space."""

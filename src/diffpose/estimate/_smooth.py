@@ -54,7 +54,7 @@ from ._smooth_residuals import _prior_residuals, _residuals
 from ._solve import chi2_quantile, padded_length, solve_sequence
 from ._status import Status
 from ._strength import select_strength
-from ._validate import as_float_array
+from ._validate import as_float_array, check_positive_scalar
 
 # relaxation of a prior the data contradict: at most this many rounds, q × this factor each
 _MAX_RELAX = 6
@@ -160,15 +160,8 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
             raise ValueError("prior_huber must be 'auto', None or a positive number (in units "
                              f"of the prior's SD); got {prior_huber!r}.")
     default_tol = 1e-6 if jnp.dtype(dtype) == jnp.float64 else 1e-2
-    tols = []
-    for name, tol in (("rtol", rtol), ("atol", atol)):
-        if tol is None:
-            tol = default_tol
-        elif not (isinstance(tol, (int, float, np.floating, np.integer))
-                  and np.isfinite(tol) and tol > 0):
-            raise ValueError(f"{name} must be a positive number; got {tol!r}.")
-        tols.append(float(tol))
-    rtol_f, atol_f = tols
+    rtol_f, atol_f = (default_tol if tol is None else check_positive_scalar(tol, name)
+                      for name, tol in (("rtol", rtol), ("atol", atol)))
     if sigma_px is not None and not (np.isfinite(sigma_px) and sigma_px > 0):
         raise ValueError(f"sigma_px must be positive and finite; got {sigma_px!r}.")
     if isinstance(px, jax.core.Tracer) and (init is None or q_user is None):
