@@ -115,22 +115,27 @@ def test_retracted_residuals_derivatives_are_autodiffs(tilted_geometry):
     def custom(y, px, mk):
         return retracted_residuals(y, (start, mk, px, w, cam))
 
-    np.testing.assert_allclose(custom(y, pixels, markers), plain(y, pixels, markers), atol=1e-9)
-    for arg in range(3):
-        np.testing.assert_allclose(jax.jacfwd(custom, arg)(y, pixels, markers),
-                                   jax.jacfwd(plain, arg)(y, pixels, markers),
-                                   rtol=1e-7, atol=1e-9)
-        np.testing.assert_allclose(jax.jacrev(custom, arg)(y, pixels, markers),
-                                   jax.jacrev(plain, arg)(y, pixels, markers),
-                                   rtol=1e-7, atol=1e-9)
-
+    # every derivative of both functions in one compiled call (eagerly, op by op, this test
+    # took ~30 s)
     def cost(fn):
         return lambda y, px: 0.5 * jnp.sum(fn(y, px, markers) ** 2)
 
-    np.testing.assert_allclose(jax.hessian(cost(custom))(y, pixels),
-                               jax.hessian(cost(plain))(y, pixels), rtol=1e-6, atol=1e-6)
-    mixed = lambda fn: jax.jacfwd(jax.grad(cost(fn)), 1)(y, pixels)  # noqa: E731
-    np.testing.assert_allclose(mixed(custom), mixed(plain), rtol=1e-7, atol=1e-9)
+    @jax.jit
+    def derivatives(y, px, mk):
+        out = []
+        for fn in (custom, plain):
+            out.append([fn(y, px, mk)]
+                       + [jax.jacfwd(fn, arg)(y, px, mk) for arg in range(3)]
+                       + [jax.jacrev(fn, arg)(y, px, mk) for arg in range(3)]
+                       + [jax.hessian(cost(fn))(y, px), jax.jacfwd(jax.grad(cost(fn)), 1)(y, px)])
+        return out
+
+    got, want = derivatives(y, pixels, markers)
+    np.testing.assert_allclose(got[0], want[0], atol=1e-9)
+    for g_, w_ in zip(got[1:7], want[1:7], strict=True):  # first derivatives
+        np.testing.assert_allclose(g_, w_, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(got[7], want[7], rtol=1e-6, atol=1e-6)  # Hessian along y
+    np.testing.assert_allclose(got[8], want[8], rtol=1e-7, atol=1e-9)  # d(gradient)/d(pixels)
 
 
 @pytest.mark.parametrize("shape", [(7, 3), (2, 5, 3)])
