@@ -21,6 +21,14 @@ def chewing():
     return case, px, per
 
 
+@pytest.fixture(scope="module")
+def chewing_smoothed(chewing):
+    """The default smoothed solve of `chewing`, times in seconds (shared by the tests that
+    compare against it)."""
+    case, px, per = chewing
+    return dp.solve_smoothed(case.body, px, case.geometry, init=per, times_s=case.times_s)
+
+
 def _beads_world(pose, body):
     return np.asarray(pose.apply(body.markers_mm))
 
@@ -36,12 +44,12 @@ def _sd(fit, geometry):
                                axis2=2))
 
 
-def test_time_unit_does_not_change_the_result(chewing):
+def test_time_unit_does_not_change_the_result(chewing, chewing_smoothed):
     case, px, per = chewing
     fits = {unit: dp.solve_smoothed(case.body, px, case.geometry, init=per,
                                     times_s=case.times_s * scale)
-            for unit, scale in (("s", 1.0), ("ms", 1e3), ("frames", case.fps))}
-    ref = fits["s"]
+            for unit, scale in (("ms", 1e3), ("frames", case.fps))}
+    ref = chewing_smoothed
     sd = _sd(ref, case.geometry)
     for unit, scale in (("ms", 1e3), ("frames", case.fps)):
         fit = fits[unit]
@@ -154,6 +162,24 @@ def test_five_percent_random_frames_in_two_thousand():
     assert np.sqrt(np.mean(err[:, 3:5] ** 2)) <= 0.09
 
 
+def test_out_of_steps_is_converged_only_on_the_statistical_scale(chewing):
+    """A joint solve that uses all of `max_steps` has converged if the Gauss–Newton step left
+    at its solution is below 1e-3 of every DOF's SD: after 2 steps (optimistix' own test needs
+    4 here) the poses are the converged ones to far less than that; after 1 step they are
+    not, and every frame says NOT_CONVERGED. (Gaussian prior: with the robust one a solve
+    that does not converge falls back to the Gaussian solution.)"""
+    case, px, per = chewing
+    ref, one, two = (dp.solve_smoothed(case.body, px, case.geometry, init=per,
+                                       times_s=case.times_s, prior_huber=None, max_steps=k)
+                     for k in (30, 1, 2))
+    sd = _sd(ref, case.geometry)
+    assert np.all(np.asarray(one.status) == dp.Status.NOT_CONVERGED)
+    assert not np.any(np.asarray(one.converged))
+    assert np.all(np.asarray(two.status) == np.asarray(ref.status))
+    assert np.all(np.abs(_detector_errors(ref.pose, two.pose, case.geometry)) <= 1e-3 * sd)
+    assert int(np.asarray(two.num_steps)[0]) == 2 < int(np.asarray(ref.num_steps)[0])
+
+
 def test_a_frame_that_fails_the_residual_test_after_smoothing_is_flagged(chewing):
     case, px, per = chewing
     bad = px.copy()
@@ -209,48 +235,49 @@ import numpy as np
 import jax
 import diffpose as dp
 assert not jax.config.jax_enable_x64
-seq = dp.simulate.knee_flexion_sequence(sigma_px=0.15, seed=0, cycles=4)
-body = seq.femur.subset(range(6))
-px = np.asarray(seq.femur_px[:, :6])
-fit = dp.solve_smoothed(body, px, seq.geometry, times_s=seq.times_s)
-np.savez(sys.argv[1], t=np.asarray(fit.pose.translation_mm), status=np.asarray(fit.status),
+case = dp.simulate.motion_case("chewing", fps=250.0, duration_s=0.4, num_beads=6,
+                               origin_offset_mm=66.0, seed=3)
+px = np.load(sys.argv[1])  # the parent's float64 pixels
+fit = dp.solve_smoothed(case.body, px, case.geometry, times_s=case.times_s)
+np.savez(sys.argv[2], t=np.asarray(fit.pose.translation_mm),
+         q=np.asarray(fit.pose.quaternion_wxyz), status=np.asarray(fit.status),
          dtype=str(fit.pose.translation_mm.dtype), cov=np.asarray(fit.covariance))
 """
 
 
-def test_float32_smoothing_converges(tmp_path):
+def test_float32_smoothing_converges(tmp_path, chewing, chewing_smoothed):
     """With JAX's x64 off (`DIFFPOSE_NO_X64=1`, run in a subprocess with the suite's XLA flags)
     the joint solve converges and smooths as well as in float64. Before, every frame came back
     NOT_CONVERGED: float32 could not factorise a normal matrix whose diagonal spans ~10⁷ (now
     scaled to a unit diagonal), the rounding of poses ~700 mm from the source made each step's
     prior accelerations jitter beyond any tolerance (now `Δbase + Δy`; float32 tolerance
     1e-2), and the strength search trusted likelihoods of grid points that had lost every
-    digit (out-of-plane prior 800× too stiff; now 1000 ulp)."""
+    digit (out-of-plane prior 800× too stiff; now 1000 ulp). The case is the module's chewing
+    trial, whose float64 solves the other tests share."""
     import os
     import subprocess
     import sys
 
-    out = tmp_path / "f32.npz"
+    case, px, per = chewing
+    inp, out = tmp_path / "px.npy", tmp_path / "f32.npz"
+    np.save(inp, np.asarray(px))
     env = dict(os.environ, DIFFPOSE_NO_X64="1", JAX_ENABLE_X64="0")
-    run = subprocess.run([sys.executable, "-c", _FLOAT32_SCRIPT, str(out)], env=env,
-                         capture_output=True, text=True, timeout=600)
+    run = subprocess.run([sys.executable, "-c", _FLOAT32_SCRIPT, str(inp), str(out)],
+                         env=env, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-2000:]
     got = np.load(out)
     assert str(got["dtype"]) == "float32"
     assert np.all(np.isin(got["status"], [dp.Status.OK, dp.Status.INTERPOLATED]))
     assert np.all(np.isfinite(got["cov"]))
-    seq = dp.simulate.knee_flexion_sequence(sigma_px=0.15, seed=0, cycles=4)
-    body, px = seq.femur.subset(range(6)), np.asarray(seq.femur_px[:, :6])
-    per = dp.solve_sequence(body, px, seq.geometry)
-    ref = dp.solve_smoothed(body, px, seq.geometry, times_s=seq.times_s, init=per)
-    true = np.asarray(seq.femur_pose.translation_mm)  # world axes = detector axes here
+    f32 = dp.Pose(jnp.asarray(got["q"], float), jnp.asarray(got["t"], float))
 
-    def rmse(t):
-        return np.sqrt(np.mean((np.asarray(t) - true) ** 2, axis=0))
+    def rmse(pose):
+        err = _detector_errors(case.poses, pose, case.geometry)
+        return np.sqrt(np.mean(err ** 2, axis=0))
 
-    f32, f64, raw = rmse(got["t"]), rmse(ref.pose.translation_mm), rmse(per.pose.translation_mm)
-    assert np.all(f32 <= 1.2 * f64), (f32, f64)
-    assert f32[2] < 0.5 * raw[2], (f32, raw)  # out of plane: smoothing helps
+    r32, r64, raw = rmse(f32), rmse(chewing_smoothed.pose), rmse(per.pose)
+    assert np.all(r32 <= 1.2 * r64), (r32, r64)
+    assert r32[5] < 0.5 * raw[5], (r32, raw)  # out of plane: smoothing helps
 
 
 def test_bad_input_names_the_argument(chewing):

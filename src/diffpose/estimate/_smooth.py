@@ -61,6 +61,10 @@ _MAX_RELAX = 6
 _RELAX_FACTOR = 10.0
 # no relaxation of a DOF whose mean(S) / mean(P) is already below this
 _MIN_PRIOR_GAIN = 2.0
+# a joint solve that used all `max_steps` has still converged if the Gauss–Newton step that
+# remains at its solution is below this fraction of every DOF's SD (float64 / float32)
+_STEP_TOL_SD = 1e-3
+_STEP_TOL_SD_F32 = 1e-2
 
 
 def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None, times_s=None,
@@ -103,7 +107,10 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
             `atol + rtol × |its value|`. Default 1e-6 in float64; 1e-2 in float32 (JAX's x64
             off), where the rounding of poses ~700 mm from the source alone moves whitened
             residuals by several 1e-3 from step to step (a 1% of σ change is still far below
-            the noise).
+            the noise). A solve that runs out of `max_steps` has converged all the same if
+            the Gauss–Newton step that remains at its solution is below 1e-3 of every DOF's
+            SD (1e-2 in float32, whose rounding can keep the residuals moving by a few 1e-2
+            at a solution whose remaining step is ~1e-3 SD).
 
     With `smoothing=None` each DOF's strength is first chosen by maximum marginal likelihood of
     the per-frame poses, then relaxed (× 10, up to 6 times) while the per-frame poses scatter
@@ -403,17 +410,28 @@ def _smoothed_core(base, markers, pixels, weights, cam, inv_sigma, times, frame,
     # marginal covariances of y at the solution, mapped to the left-perturbation tangent of
     # the solution poses (PoseFit convention) by the left Jacobian.
     lin_fn = lambda v: _residuals(v, args)  # noqa: E731
-    _, jvp = jax.linearize(lin_fn, jax.lax.stop_gradient(y))
+    r_end, jvp = jax.linearize(lin_fn, jax.lax.stop_gradient(y))
     op = lx.FunctionLinearOperator(jvp, jax.eval_shape(lambda: y))
     state = solver_lin.init(op, {})
-    cov = _tangent_covariance(y, solver_lin.marginal_covariances(state))
+    marg = solver_lin.marginal_covariances(state)
+    cov = _tangent_covariance(y, marg)
+    # The Gauss–Newton step that remains at the solution, per DOF in units of its own SD: a
+    # solve that ran out of steps with what remains below `_STEP_TOL_SD` has converged on the
+    # statistical scale (in float32 the whitened residuals' rounding moves them by a few 1e-2
+    # from step to step at a solution whose remaining step is ~1e-3 SD, so optimistix'
+    # change-based test alone never fires there)
+    step = solver_lin.compute(state, jax.tree_util.tree_map(jnp.negative, r_end), {})[0]
+    sd = jnp.sqrt(jnp.diagonal(marg, axis1=1, axis2=2))
+    remaining = jnp.max(jnp.where(real[:, None], jnp.abs(step) / sd, 0.0))
+    step_tol = _STEP_TOL_SD if y.dtype == jnp.float64 else _STEP_TOL_SD_F32
     probes = _noise_probes(solver_lin, state, usable, real, frame, noise_model)
 
     res = jax.vmap(lambda p, px, w: linearise(p, markers, px, w, cam).residuals())(
         poses, pixels, weights)
     nvis = jnp.sum(weights, axis=1)
     cost = jnp.sum(res**2, axis=(1, 2))
-    converged = sol.result == optx.RESULTS.successful
+    converged = (sol.result == optx.RESULTS.successful) | (
+        (sol.result == optx.RESULTS.nonlinear_max_steps_reached) & (remaining <= step_tol))
     status = jnp.where(usable, Status.OK, Status.INTERPOLATED).astype(jnp.int32)
     status = jnp.where(converged, status, Status.NOT_CONVERGED)
     nan = jnp.asarray(jnp.nan, y.dtype)
