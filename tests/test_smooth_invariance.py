@@ -124,6 +124,30 @@ def test_never_worse_than_per_frame_at_any_frame_rate(fps):
     assert ratio[5] >= 1.2  # out of plane clearly better
 
 
+def test_robust_prior_converges_on_an_impact():
+    """The default robust prior (`prior_huber="auto"`) is solved, not replaced by its Gaussian
+    fallback, on an impact at 250 frames/s. Its residuals carry Newton's curvature of the
+    pseudo-Huber loss, and full Newton steps from the Gaussian model's solution raised the
+    cost from the first step until the factor was singular: on impacts, knee and near-static
+    motions at 250-1000 frames/s every robust pass failed and the Gaussian solution came back
+    (identical to `prior_huber=None`). The steps are now cut back until the cost decreases."""
+    case = dp.simulate.motion_case("impact", fps=250.0, duration_s=1.0, num_beads=6,
+                                   origin_offset_mm=66.0, seed=0)
+    px = dp.simulate.noisy_pixels(case, SIGMA, drift_px=0.02, seed=1)
+    per = dp.solve_sequence(case.body, px, case.geometry)
+    robust, gauss = (dp.solve_smoothed(case.body, px, case.geometry, times_s=case.times_s,
+                                       init=per, prior_huber=ph) for ph in ("auto", None))
+    for fit in (robust, gauss):
+        assert np.all(np.asarray(fit.status) == dp.Status.OK)
+    sd = _sd(gauss, case.geometry)
+    moved = np.abs(_detector_errors(gauss.pose, robust.pose, case.geometry)) / sd
+    assert moved.max() > 0.05, moved.max()  # not the Gaussian solution
+    rmse = [np.sqrt(np.mean(_detector_errors(case.poses, f.pose, case.geometry) ** 2, 0))
+            for f in (robust, gauss, per)]
+    assert np.all(rmse[0] <= 1.05 * rmse[1]), rmse  # and no worse than it
+    assert np.all(rmse[0] <= rmse[2]), rmse  # nor than per frame
+
+
 def test_bad_frames_are_bridged_not_reported_ok(chewing):
     # issue 15 item 1: a frame of random pixels was reported OK with t = [-5, 7, 286]
     case, px, per = chewing

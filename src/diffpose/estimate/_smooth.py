@@ -11,8 +11,10 @@ or an interpolation across frames without one): `pose_t = B_t.retract(y_t)`. Res
   density `q` per DOF. This is the discretised constant-velocity Gauss–Markov model, valid
   for uneven sampling.
 
-The problem is solved by optimistix Gauss–Newton whose linear solver (`_banded.py`) recovers
-the block-banded Jacobian from 6 + 9 coloured JVPs and factorises the normal equations in O(T).
+The problem is solved by Gauss–Newton with a line search on the cost (`_smooth_solve.py`;
+optimistix' Gauss–Newton at the solution where the result may be differentiated), whose linear
+solver (`_banded.py`) recovers the block-banded Jacobian from 6 + 9 coloured JVPs and
+factorises the normal equations in O(T).
 The marginal covariance of every frame's pose comes from the same factor (selected
 inversion), so frames bridged across a gap get an honestly growing uncertainty.
 """
@@ -51,7 +53,8 @@ from ._smooth_inputs import (
     _unwrapped_coordinates,
 )
 from ._smooth_residuals import _prior_residuals, _residuals
-from ._solve import chi2_quantile, padded_length, solve_sequence
+from ._smooth_solve import solve_joint
+from ._solve import _is_traced, chi2_quantile, padded_length, solve_sequence
 from ._status import Status
 from ._strength import select_strength
 from ._validate import as_float_array, check_positive_scalar
@@ -102,7 +105,8 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
         correlated_noise: let the covariances carry centroid errors that are correlated in
             time (a share of the noise and its correlation fitted to the autocorrelation of
             the per-frame residuals, `_noise_model`); `False` treats the noise as white.
-        max_steps, rtol, atol: optimistix Gauss–Newton settings: the solve stops once no
+        max_steps, rtol, atol: the Gauss–Newton solve's settings (as optimistix'
+            `GaussNewton`'s; its steps are cut back until the cost decreases): it stops once no
             increment and no whitened residual changed in the last step by more than
             `atol + rtol × |its value|`. Default 1e-6 in float64; 1e-2 in float32 (JAX's x64
             off), where the rounding of poses ~700 mm from the source alone moves whitened
@@ -278,8 +282,11 @@ def solve_smoothed(body: RigidBody, pixels, geometry: XrayGeometry, *, mask=None
     core_args = (base, markers, px_safe, weights_j, cam, inv_sigma, tau_j, frame,
                  jnp.sqrt(jnp.asarray(q_tau, dtype)), huber_j)
     noise_model = _noise_model(init, usable, correlated_noise)
+    # under a transformation (grad, jit) the result may be differentiated: the solve then ends
+    # with optimistix' Gauss–Newton at the solution for its implicit adjoint
+    traced = _is_traced(px, body, geometry, sigma_px, q_user)
     settings = (jnp.asarray(usable_p), real, jnp.asarray(noise_model, dtype), int(max_steps),
-                rtol_f, atol_f)
+                rtol_f, atol_f, traced)
     no_huber = jnp.full((6,), jnp.inf, dtype)
     # c = inf makes the pseudo-Huber loss exactly quadratic; passing an array in every pass
     # keeps one compiled executable for all of them
@@ -397,15 +404,12 @@ def _model_solution(frames, prior, res, base, y_lin, sqrt_q, times, frame):
 
 @eqx.filter_jit
 def _smoothed_core(base, markers, pixels, weights, cam, inv_sigma, times, frame, sqrt_q, huber,
-                   prior_huber, y0, usable, real, noise_model, max_steps, rtol, atol):
+                   prior_huber, y0, usable, real, noise_model, max_steps, rtol, atol, traced):
     num = pixels.shape[0]
     solver_lin = BandedSequenceSolver(num, separable=True)  # the prior: `_prior_residuals`
-    solver = optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=solver_lin)
     args = (base, markers, pixels, weights, cam, inv_sigma, times, frame, sqrt_q, huber,
             prior_huber, real)
-    sol = optx.least_squares(_residuals, solver, y0, args, max_steps=max_steps, throw=False,
-                             adjoint=optx.ImplicitAdjoint(linear_solver=solver_lin))
-    y = sol.value
+    y, num_steps, result = solve_joint(args, y0, solver_lin, max_steps, rtol, atol, traced)
     poses = base.retract(y)
     # marginal covariances of y at the solution, mapped to the left-perturbation tangent of
     # the solution poses (PoseFit convention) by the left Jacobian.
@@ -430,8 +434,8 @@ def _smoothed_core(base, markers, pixels, weights, cam, inv_sigma, times, frame,
         poses, pixels, weights)
     nvis = jnp.sum(weights, axis=1)
     cost = jnp.sum(res**2, axis=(1, 2))
-    converged = (sol.result == optx.RESULTS.successful) | (
-        (sol.result == optx.RESULTS.nonlinear_max_steps_reached) & (remaining <= step_tol))
+    converged = (result == optx.RESULTS.successful) | (
+        (result == optx.RESULTS.nonlinear_max_steps_reached) & (remaining <= step_tol))
     status = jnp.where(usable, Status.OK, Status.INTERPOLATED).astype(jnp.int32)
     status = jnp.where(converged, status, Status.NOT_CONVERGED)
     nan = jnp.asarray(jnp.nan, y.dtype)
@@ -442,7 +446,7 @@ def _smoothed_core(base, markers, pixels, weights, cam, inv_sigma, times, frame,
         rms_px=jnp.where(nvis > 0, jnp.sqrt(cost / jnp.maximum(nvis, 1)), nan),
         cost=cost,
         num_visible=nvis.astype(jnp.int32),
-        num_steps=jnp.broadcast_to(sol.stats["num_steps"], (num,)).astype(jnp.int32),
+        num_steps=jnp.broadcast_to(num_steps, (num,)).astype(jnp.int32),
         covariance=cov,
         sigma_px=1.0 / inv_sigma,
         residuals_px=jnp.where(weights[..., None] > 0, res, nan),

@@ -106,3 +106,21 @@ def _residuals(y, args):
         "frames": jnp.concatenate([frames, pad * y], axis=-1),
         "prior": prior * real[2:, None].astype(y.dtype),
     }
+
+
+def _objective(y, args):
+    """The joint problem's cost at `y`: half the sum of squares of the frame residuals (whose
+    marker Huber scaling is `√ρ`) plus the prior's pseudo-Huber cost `Σ ½ρ_c(a)`, written as
+    `a² / (1 + √(1 + (a/c)²))` (`½a²` at `c = inf`). Not `½ Σ _residuals²`: the robust prior's
+    residuals carry Newton's curvature, not the cost's value (`_newton_huber`)."""
+    (base, markers, pixels, weights, cam, inv_sigma, times, frame, sqrt_q, huber, prior_huber,
+     real) = args
+    frames = _frame_residuals(y, base, markers, pixels, weights, cam, inv_sigma, huber)
+    pad = (1.0 - real.astype(y.dtype))[:, None]
+    a = _prior_residuals(base, y, times, frame, sqrt_q) * real[2:, None].astype(y.dtype)
+    if prior_huber is None:
+        prior = 0.5 * jnp.sum(a**2)
+    else:
+        x = a / jnp.broadcast_to(prior_huber, a.shape)
+        prior = jnp.sum(a**2 / (1.0 + jnp.sqrt(1.0 + x**2)))
+    return 0.5 * (jnp.sum(frames**2) + jnp.sum((pad * y) ** 2)) + prior
