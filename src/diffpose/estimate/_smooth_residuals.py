@@ -113,14 +113,13 @@ def _objective(y, args):
     marker Huber scaling is `√ρ`) plus the prior's pseudo-Huber cost `Σ ½ρ_c(a)`, written as
     `a² / (1 + √(1 + (a/c)²))` (`½a²` at `c = inf`). Not `½ Σ _residuals²`: the robust prior's
     residuals carry Newton's curvature, not the cost's value (`_newton_huber`)."""
-    (base, markers, pixels, weights, cam, inv_sigma, times, frame, sqrt_q, huber, prior_huber,
-     real) = args
-    frames = _frame_residuals(y, base, markers, pixels, weights, cam, inv_sigma, huber)
-    pad = (1.0 - real.astype(y.dtype))[:, None]
-    a = _prior_residuals(base, y, times, frame, sqrt_q) * real[2:, None].astype(y.dtype)
+    prior_huber = args[10]
+    # the same residuals with the Gaussian prior: `prior` is then the accelerations `a`
+    res = _residuals(y, args[:10] + (None,) + args[11:])
+    a = res["prior"]
     if prior_huber is None:
         prior = 0.5 * jnp.sum(a**2)
     else:
         x = a / jnp.broadcast_to(prior_huber, a.shape)
         prior = jnp.sum(a**2 / (1.0 + jnp.sqrt(1.0 + x**2)))
-    return 0.5 * (jnp.sum(frames**2) + jnp.sum((pad * y) ** 2)) + prior
+    return 0.5 * jnp.sum(res["frames"] ** 2) + prior
