@@ -112,6 +112,59 @@ def test_face_on_coplanar_with_warm_start_is_checked_too():
     assert np.mean(~np.asarray(fit.ok)) > 0.3
 
 
+def test_hidden_beads_start_on_the_visible_beads_axes():
+    """Slab bodies of 6 beads with 2 hidden in every frame (2,400 frames, 12 bodies): the four
+    visible beads have a flat direction of their own, far from the body's. With the starts
+    on the body's axes both fell into one of that tetrahedron's two mirror minima and the
+    other, 20-40 SDs away and as low, went unseen: 40 of 7,420 OK frames beyond 5 SDs in a
+    larger run of this draw, 10 of 2,265 here. Starts on each frame's visible beads' axes find it
+    (`AMBIGUOUS`, the true pose as `alternative`)."""
+    rng = np.random.default_rng(1)
+    tail = ok_count = ambiguous = 0
+    for _ in range(12):
+        spread = rng.uniform(10, 30)
+        markers = rng.uniform(-spread, spread, (6, 3)) * [1.0, 1.0, 0.1]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", dp.CoplanarMarkersWarning)
+            body = dp.RigidBody(markers)
+        q = rng.normal(size=(200, 4))
+        centre = np.asarray(GEOM.source_mm) + rng.uniform(600, 900) * np.asarray(
+            GEOM.detector_normal)
+        truth = dp.Pose(q / np.linalg.norm(q, axis=1, keepdims=True),
+                        centre + rng.uniform(-30, 30, (200, 3)))
+        px = np.asarray(dp.project(GEOM, truth.apply(body.markers_mm)))
+        px = px + rng.normal(0, 0.3, px.shape)
+        mask = np.ones((200, 6), bool)
+        for i in range(200):
+            mask[i, rng.choice(6, 2, replace=False)] = False
+        fit = dp.solve_sequence(body, px, GEOM, mask=mask, sigma_px=0.3)
+        ok = np.asarray(fit.ok)
+        tail += int(np.sum(_z_max(fit, truth)[ok] > 5))
+        ok_count += int(ok.sum())
+        ambiguous += int(np.sum(np.asarray(fit.status) == dp.Status.AMBIGUOUS))
+    assert tail <= MAX_TAIL_FRAMES, (tail, ok_count)
+    assert ok_count > 0.85 * 2400 and ambiguous > 0.02 * 2400, (ok_count, ambiguous)
+
+
+def test_short_call_flags_a_misdetected_bead_by_the_f_test():
+    """Four good frames of 6 beads (24 residual dof: too few for a calibrated χ² test) and one
+    with a bead 3 px off (~150 σ²: 4× the χ² bound, 2.4× the F(6, 24) bound at 1-in-10⁵, far
+    below the former 100×-the-χ²-bound rule, under which it was `OK`): `HIGH_RESIDUAL`, and
+    the good frames `OK`."""
+    rng = np.random.default_rng(8)
+    markers = rng.uniform(-25, 25, (6, 3))
+    body = dp.RigidBody(markers)
+    hits = 0
+    for seed in range(6):
+        truth, px = _frames(body, 5, 0.2, seed=40 + seed)
+        px[2, 1] += 3.0 * np.array([0.6, 0.8])
+        fit = dp.solve_sequence(body, px, GEOM)
+        status = np.asarray(fit.status)
+        assert np.all(status[[0, 1, 3, 4]] == dp.Status.OK), status
+        hits += int(status[2] == dp.Status.HIGH_RESIDUAL)
+    assert hits == 6
+
+
 # --- Low items ----------------------------------------------------------------------------
 
 def test_one_absurd_centroid_is_high_residual():

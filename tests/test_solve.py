@@ -320,16 +320,17 @@ def _loop_against_reference(b, px, geometry, steps, max_steps=64, unlimited=Fals
     from diffpose.estimate import _solve
     from diffpose.estimate._camera import Camera, gauss_newton_converge
     from diffpose.estimate._multistart import solve_from_starts
-    from diffpose.estimate._sop import body_axes
+    from diffpose.estimate._sop import body_axes, visible_axes
 
     cam = Camera.from_geometry(geometry)
     markers = jnp.asarray(b.markers_mm)
-    axes = body_axes(markers)
     visible = jnp.asarray(np.all(np.isfinite(px), -1))
     inp = jax.vmap(lambda p, v: _solve._frame_inputs(markers, p, v, cam))(jnp.asarray(px),
                                                                            visible)
     x, w = inp["px"], inp["w"]
-    hyps = jax.vmap(lambda p, v: _solve._starts(markers, axes, p, v, cam, None))(x, w)
+    # each frame's visible markers' axes (the body's where all are visible)
+    axes = jax.vmap(lambda v: visible_axes(markers, v, body_axes(markers)))(w)
+    hyps = jax.vmap(lambda p, v, a: _solve._starts(markers, a, p, v, cam, None))(x, w, axes)
     poses, costs, k, pose, lin, num, done = solve_from_starts(
         markers, axes, x, w, cam, hyps, steps, max_steps, 1e-10, 1e-12)
     if unlimited:
@@ -341,12 +342,12 @@ def _loop_against_reference(b, px, geometry, steps, max_steps=64, unlimited=Fals
                                                    big[6]))):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
-    def reference(p, v):
-        hp, hc, kk = _solve._refined_hypotheses(markers, axes, p, v, cam, steps, mirror=True)
+    def reference(p, v, a):
+        hp, hc, kk = _solve._refined_hypotheses(markers, a, p, v, cam, steps, mirror=True)
         return hp, hc, kk, gauss_newton_converge(hp[kk], markers, p, v, cam, max_steps, 1e-10,
                                                  1e-12)
 
-    hp, hc, kk, (rpose, rcost, rnum, rdone) = jax.vmap(reference)(x, w)
+    hp, hc, kk, (rpose, rcost, rnum, rdone) = jax.vmap(reference)(x, w, axes)
     # frames too sparse to solve run on stand-in pixels whose costs tie at ~1e-22 and are
     # discarded: compared where the result is used
     use = np.asarray(inp["usable"])
@@ -374,7 +375,8 @@ def test_batch_loop_matches_the_per_frame_reference(body, tilted_geometry):
     """`solve_from_starts` (one loop over the batch, shared iteration counter) gives what the
     per-frame functions it replaces give: `_refined_hypotheses(..., mirror=True)` and then
     `gauss_newton_converge` from the best; on a planar body near face-on (where the mirror
-    start matters), frames with NaN and 3 beads, an absurd centroid, and gn_steps 0 and 3."""
+    start matters), frames with NaN and 3 beads, frames with 4 and 5 beads (whose starts use
+    their visible markers' axes), an absurd centroid, and gn_steps 0 and 3."""
     g = tilted_geometry
     rng = np.random.default_rng(31)
     with pytest.warns(dp.CoplanarMarkersWarning):
@@ -391,5 +393,8 @@ def test_batch_loop_matches_the_per_frame_reference(body, tilted_geometry):
         px[3] = np.nan
         px[5, :-3] = np.nan
         px[7, 0] += 60.0
+        px[9, -4:] = np.nan if b is body else px[9, -4:]
+        px[11, :2] = np.nan
+        px[12, 1::3] = np.nan
         use = _loop_against_reference(b, px, g, steps, unlimited=b is body)
         assert use.sum() == n - 2

@@ -32,7 +32,8 @@ def solve_from_starts(markers, axes, px, w, cam: Camera, hyps: Pose, gn_steps: i
                       max_steps: int, rel_tol: float, abs_tol: float):
     """The three refined starts and the converged solve of a batch of `B` frames.
 
-    `px (B,n,2)`, `w (B,n)`, `hyps` a `Pose` of batch shape `(B, 2)`. The convergence test is
+    `px (B,n,2)`, `w (B,n)`, `axes (B,3,3)` each frame's visible markers' principal axes
+    (`visible_axes`), `hyps` a `Pose` of batch shape `(B, 2)`. The convergence test is
     that of `gauss_newton_converge`. Returns `(poses (B,3), costs (B,3) (inf where not
     finite), best (B,), pose (B,), its Linearisation (B,), converging steps (B,), done (B,))`.
     """
@@ -84,7 +85,7 @@ def solve_from_starts(markers, axes, px, w, cam: Camera, hyps: Pose, gn_steps: i
         def mirror_start(_):
             b01 = jnp.where(rc[:, 0] <= rc[:, 1], 0, 1)
             best = Pose(rq[rows, b01], rt[rows, b01])
-            return jax.vmap(lambda p: mirror_pose(p, markers, axes, cam))(best)
+            return jax.vmap(lambda p, a, v: mirror_pose(p, markers, a, cam, v))(best, axes, w)
 
         def other_start(_):
             kb = jnp.argmin(rc, axis=1)

@@ -39,7 +39,8 @@ from ._camera import (
 )
 from ._fit import PoseFit
 from ._multistart import solve_from_starts
-from ._sop import body_axes, is_collinear, mirror_pose, sop_hypotheses, weighted_spread
+from ._sop import (body_axes, is_collinear, mirror_pose, sop_hypotheses, visible_axes,
+                   weighted_spread)
 from ._status import Status
 from ._validate import as_float_array, check_inputs
 
@@ -60,6 +61,31 @@ def chi2_quantile(dof, z=4.264891):
     """Wilson–Hilferty approximation of the χ² quantile (z = 4.26: upper 1e-5)."""
     k = jnp.maximum(dof, 1.0)
     return k * (1.0 - 2.0 / (9.0 * k) + z * jnp.sqrt(2.0 / (9.0 * k))) ** 3
+
+
+def f_cost_bound(dof, pooled_dof, p=1e-5):
+    """Cost bound (in units of the pooled variance `s²`) that a frame with `dof` residual
+    degrees of freedom exceeds with probability `p` when `s²` is itself estimated on
+    `pooled_dof`: `dof` times the upper-`p` quantile of F(dof, pooled_dof).
+
+    The χ² test at an estimated noise level is an F test; the χ² quantile is its limit for
+    a large pool, but at 6-28 pooled dof the F quantile is 18-1.7 times the χ² one
+    (per frame dof). Found by bisection on `betainc` in `log y`, `y = d / (d + k F)`
+    (`I_y(d/2, k/2) = p`), 64 halvings of [-745, 0].
+    """
+    k = jnp.maximum(dof, 1.0)
+    d = jnp.maximum(pooled_dof, 1.0)
+
+    def halve(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        above = jax.scipy.special.betainc(0.5 * d, 0.5 * k, jnp.exp(mid)) > p
+        return jnp.where(above, lo, mid), jnp.where(above, mid, hi)
+
+    lo = jnp.full(jnp.broadcast_shapes(k.shape, d.shape), -745.0, k.dtype)
+    lo, hi = jax.lax.fori_loop(0, 64, halve, (lo, jnp.zeros_like(lo)))
+    y = jnp.exp(0.5 * (lo + hi))
+    return d * (1.0 / y - 1.0)
 
 
 NONLINEAR_RISE = 16.8
@@ -107,7 +133,7 @@ def _refined_hypotheses(markers, axes, px, w, cam, gn_steps, init=None, mirror=F
                               poses.quaternion_wxyz[1]),
                     jnp.where(costs[0] <= costs[1], poses.translation_mm[0],
                               poses.translation_mm[1]))
-        m, mcost = gauss_newton(mirror_pose(best, markers, axes, cam), markers, px, w, cam,
+        m, mcost = gauss_newton(mirror_pose(best, markers, axes, cam, w), markers, px, w, cam,
                                 gn_steps)
         mcost = jnp.where(jnp.isfinite(mcost), mcost, jnp.inf)
         poses = Pose(jnp.concatenate([poses.quaternion_wxyz, m.quaternion_wxyz[None]]),
@@ -141,6 +167,7 @@ def _frame_optimistix(markers, axes, pixels, visible, init, cam, solver, max_ste
     """One frame by optimistix from the best refined hypothesis (the traced path)."""
     inp = _frame_inputs(markers, pixels, visible, cam)
     px, w = inp["px"], inp["w"]
+    axes = visible_axes(markers, w, axes)
     hposes, hcosts, k = _refined_hypotheses(markers, axes, px, w, cam, gn_steps, init,
                                             mirror=True)
     start = jax.lax.stop_gradient(hposes[k])
@@ -200,8 +227,9 @@ def _solve_frames(markers, axes, pixels, visible, init, cam, solver, max_steps, 
     rel, tiny = ((GN_REL_TOL, GN_ABS_TOL_PX2) if markers.dtype == jnp.float64
                  else (GN_REL_TOL_F32, GN_ABS_TOL_PX2_F32))
     inp = jax.vmap(lambda p, v: _frame_inputs(markers, p, v, cam))(pixels, visible)
-    hyps = jax.vmap(lambda x, v, i: _starts(markers, axes, x, v, cam, i),
-                    in_axes=(0, 0, in_axes))(inp["px"], inp["w"], init)
+    axes = jax.vmap(lambda v: visible_axes(markers, v, axes))(inp["w"])
+    hyps = jax.vmap(lambda x, v, a, i: _starts(markers, a, x, v, cam, i),
+                    in_axes=(0, 0, 0, in_axes))(inp["px"], inp["w"], axes, init)
     hposes, hcosts, k, pose, lin, num_steps, done = solve_from_starts(
         markers, axes, inp["px"], inp["w"], cam, hyps, gn_steps, max_steps, rel, tiny)
     return jax.vmap(lambda i, v, hp, hc, kk, p, ln, ns, d: _frame_outputs(
@@ -263,6 +291,14 @@ def _solve_batch_all(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
     # Too few residual dof for a calibrated χ² test (a short call): still flag frames a
     # hundred times beyond the robust (median) level, e.g. a random frame among a few good.
     high = high | (~chi2_usable & (dof > 0) & (out["cost"] > 100.0 * s2_0 * chi2_quantile(dof)))
+    # ... and, where some frames were pooled, the F test at the pooled level: the cost over
+    # s² is F-distributed for a good frame; an exchange of two beads among six (a cost 30-100
+    # times the χ² quantile, e.g. 56 px² at σ = 0.19 px) passed the 100× rule in a call of
+    # five good frames.
+    frame_dofs = 2.0 * jnp.arange(4, markers.shape[0] + 1, dtype=dtype) - 6.0
+    bounds = f_cost_bound(frame_dofs, jnp.where(chi2_usable, 30.0, total_dof))
+    bound = bounds[jnp.clip(out["nvis"] - 4, 0, markers.shape[0] - 4)]
+    high = high | (~chi2_usable & (total_dof > 0) & (dof > 0) & (out["cost"] > s2 * bound))
     high = high | (out["rms"] > max_rms_px)
     # Per candidate (T, 2): the actual cost rise over the solution and the one the covariance
     # predicts (its squared Mahalanobis distance), both in units of σ².
@@ -504,10 +540,11 @@ def initial_pose(body: RigidBody, pixels, geometry: XrayGeometry, mask=None,
 
 @eqx.filter_jit
 def _initial_batch(markers, pixels, visible, cam, gn_steps):
-    axes = body_axes(markers)
     w = visible.astype(markers.dtype)
+    axes = body_axes(markers)
+    axes = jax.vmap(lambda v: visible_axes(markers, v, axes))(w)
     px = jnp.where(visible[..., None], pixels, cam.pp)
-    hyps = jax.vmap(lambda x, v: _starts(markers, axes, x, v, cam, None))(px, w)
+    hyps = jax.vmap(lambda x, v, a: _starts(markers, a, x, v, cam, None))(px, w, axes)
     # the refined hypotheses alone (no converging steps): the loop of `solve_sequence`
     poses, _, k, _, _, _, _ = solve_from_starts(markers, axes, px, w, cam, hyps, gn_steps, 0,
                                                 0.0, 0.0)

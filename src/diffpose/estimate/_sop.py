@@ -18,6 +18,7 @@ for near-planar layouts both may fit, which the solver reports as `AMBIGUOUS`.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from ..geometry import Pose
@@ -34,6 +35,53 @@ def body_axes(markers):
     evals, evecs = jnp.linalg.eigh(d.T @ d)
     evecs = evecs[:, ::-1]
     return evecs.at[:, 2].multiply(jnp.where(jnp.linalg.det(evecs) < 0, -1.0, 1.0))
+
+
+def visible_axes(markers, weights, axes):
+    """Principal axes `(3,3)` of the visible markers of one frame (`weights (n,)`, 0 where
+    hidden); `axes`, the body's, where every marker is visible.
+
+    The scaled-orthographic hypotheses trust the regression on the two axes of largest
+    spread, and the mirror start reflects about the axis of least spread: of the markers the
+    frame sees. Four visible beads of a well spread body are a tetrahedron with a plane of
+    its own, often far from the body's (the two mirror minima are then those of that plane;
+    with the body's axes both starts fell into one minimum and a second one, as low and
+    20-40 SDs away, went unseen: a wrong pose labelled `OK`). Only the least-spread
+    direction matters (any orthonormal pair spanning the other two gives the same
+    hypotheses), so it is found in closed form: the smallest eigenvalue of the scatter by
+    the trigonometric solution of the characteristic cubic, its eigenvector as the largest
+    cross product of two rows of `C - λ I`. A starting point only: no gradient.
+    """
+    markers, weights = jax.lax.stop_gradient(markers), jax.lax.stop_gradient(weights)
+    _, c = weighted_spread(markers, weights)
+    q = (c[0][0] + c[1][1] + c[2][2]) / 3.0
+    off = c[0][1] ** 2 + c[0][2] ** 2 + c[1][2] ** 2
+    p2 = (c[0][0] - q) ** 2 + (c[1][1] - q) ** 2 + (c[2][2] - q) ** 2 + 2.0 * off
+    p = jnp.sqrt(jnp.maximum(p2 / 6.0, 0.0))
+    spread = p > 1e-9 * jnp.maximum(jnp.abs(q), 1e-300)
+    ps = jnp.where(spread, p, 1.0)
+    b = [[(c[i][j] - (q if i == j else 0.0)) / ps for j in range(3)] for i in range(3)]
+    det = (b[0][0] * (b[1][1] * b[2][2] - b[1][2] * b[2][1])
+           - b[0][1] * (b[1][0] * b[2][2] - b[1][2] * b[2][0])
+           + b[0][2] * (b[1][0] * b[2][1] - b[1][1] * b[2][0]))
+    phi = jnp.arccos(jnp.clip(0.5 * det, -1.0, 1.0)) / 3.0
+    lam = q + 2.0 * p * jnp.cos(phi + 2.0 * jnp.pi / 3.0)
+    rows = [jnp.stack([c[i][j] - (lam if i == j else 0.0) for j in range(3)]) for i in range(3)]
+    cands = jnp.stack([jnp.cross(rows[0], rows[1]), jnp.cross(rows[0], rows[2]),
+                       jnp.cross(rows[1], rows[2])])
+    norms = jnp.sum(cands**2, axis=-1)
+    best = jnp.argmax(norms)
+    found = spread & (norms[best] > 0.0)
+    normal = cands[best] / jnp.sqrt(jnp.where(found, norms[best], 1.0))
+    # complete with the body's largest axis made orthogonal (or its second, if parallel)
+    first = axes[:, 0] - jnp.dot(axes[:, 0], normal) * normal
+    second = axes[:, 1] - jnp.dot(axes[:, 1], normal) * normal
+    use2 = jnp.sum(first**2) < 0.25
+    first = jnp.where(use2, second, first)
+    first = first / jnp.sqrt(jnp.maximum(jnp.sum(first**2), 1e-300))
+    frame = jnp.stack([first, jnp.cross(normal, first), normal], axis=1)
+    keep = jnp.all(weights > 0) | ~found
+    return jnp.where(keep, axes, frame)
 
 
 def weighted_spread(markers, weights):
@@ -119,7 +167,7 @@ def sop_hypotheses(markers, pixels, weights, cam: Camera, axes):
     )
 
 
-def mirror_pose(pose: Pose, markers, axes, cam: Camera) -> Pose:
+def mirror_pose(pose: Pose, markers, axes, cam: Camera, weights=None) -> Pose:
     """The other member of the planar two-fold ambiguity of `pose` (a starting hypothesis).
 
     A planar layout seen under (weak) perspective projects the same for plane normals `n` and
@@ -128,14 +176,18 @@ def mirror_pose(pose: Pose, markers, axes, cam: Camera) -> Pose:
     the one about `n × l` by twice the angle between `n` and `l`, applied about the centroid;
     this returns that pose, to be refined by Gauss–Newton like the scaled-orthographic
     hypotheses (for perspective and non-planar layouts the two minima are only near this
-    relation). The body's plane normal is its axis of least spread (`axes[:, 2]`). For a
-    well spread 3D body the result is simply a distant pose whose cost is high.
+    relation). The plane normal is the axis of least spread (`axes[:, 2]`: the visible
+    markers', `visible_axes`) and the centroid that of the markers with `weights` (all when
+    None). For a well spread 3D body the result is simply a distant pose whose cost is high.
 
     When the pose is face-on (`n ∥ l`) the mirror coincides with it; NaN-free there.
     """
     r = pose.rotation_matrix()
-    num = markers.shape[0]
-    cb = jnp.stack([usum(markers[:, k]) / num for k in range(3)])
+    if weights is None:
+        num = markers.shape[0]
+        cb = jnp.stack([usum(markers[:, k]) / num for k in range(3)])
+    else:
+        cb = jnp.stack(weighted_spread(markers, weights)[0])
     c = r @ cb + pose.translation_mm
     ray = c - cam.source
     ray = ray / jnp.maximum(jnp.linalg.norm(ray), 1e-30)
