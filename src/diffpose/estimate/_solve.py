@@ -39,8 +39,14 @@ from ._camera import (
 )
 from ._fit import PoseFit
 from ._multistart import solve_from_starts
-from ._sop import (body_axes, is_collinear, mirror_pose, sop_hypotheses, visible_axes,
-                   weighted_spread)
+from ._sop import (
+    body_axes,
+    is_collinear,
+    mirror_pose,
+    sop_hypotheses,
+    visible_axes,
+    weighted_spread,
+)
 from ._status import Status
 from ._validate import as_float_array, check_inputs
 
