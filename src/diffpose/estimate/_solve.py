@@ -69,26 +69,42 @@ def chi2_quantile(dof, z=4.264891):
     return k * (1.0 - 2.0 / (9.0 * k) + z * jnp.sqrt(2.0 / (9.0 * k))) ** 3
 
 
-def f_cost_bound(dof, pooled_dof, p=1e-5):
+def f_cost_bound(dof, pooled_dof, p=1e-5, max_half_dof=64):
     """Cost bound (in units of the pooled variance `s²`) that a frame with `dof` residual
     degrees of freedom exceeds with probability `p` when `s²` is itself estimated on
     `pooled_dof`: `dof` times the upper-`p` quantile of F(dof, pooled_dof).
 
     The χ² test at an estimated noise level is an F test; the χ² quantile is its limit for
     a large pool, but at 6-28 pooled dof the F quantile is 18-1.7 times the χ² one
-    (per frame dof). Found by bisection on `betainc` in `log y`, `y = d / (d + k F)`
-    (`I_y(d/2, k/2) = p`), 64 halvings of [-745, 0].
+    (per frame dof). A frame's dof `k = 2n - 6` is even, so the tail has a finite sum:
+    `P(F > f) = I_y(d/2, k/2) = y^(d/2) Σ_{j<k/2} (d/2)_j (1-y)^j / j!`,
+    `y = d / (d + k f)` (`(a)_j` the rising factorial), solved for `y` by 64 halvings of
+    `log y` in [-745, 0]: elementwise, no special function (`betainc`'s continued fraction
+    cost more to compile and to run than the solve's own loop). `max_half_dof` (static)
+    bounds `k/2`.
     """
-    k = jnp.maximum(dof, 1.0)
+    k = jnp.maximum(dof, 2.0)
     d = jnp.maximum(pooled_dof, 1.0)
+    shape = jnp.broadcast_shapes(k.shape, d.shape)
+    k, d = jnp.broadcast_to(k, shape), jnp.broadcast_to(d, shape)
+    a, m = 0.5 * d, 0.5 * k
+    log_p = jnp.log(p)
+
+    def log_tail(log_y):
+        log_1my = jnp.log(-jnp.expm1(log_y))
+        log_term, total = a * log_y, jnp.exp(a * log_y)
+        for j in range(1, max_half_dof):
+            log_term = log_term + jnp.log((a + j - 1) / j) + log_1my
+            total = total + jnp.where(j < m, jnp.exp(log_term), 0.0)
+        return jnp.log(total)
 
     def halve(_, bounds):
         lo, hi = bounds
         mid = 0.5 * (lo + hi)
-        above = jax.scipy.special.betainc(0.5 * d, 0.5 * k, jnp.exp(mid)) > p
+        above = log_tail(mid) > log_p  # the tail is larger at larger y (smaller F)
         return jnp.where(above, lo, mid), jnp.where(above, mid, hi)
 
-    lo = jnp.full(jnp.broadcast_shapes(k.shape, d.shape), -745.0, k.dtype)
+    lo = jnp.full(shape, -745.0, k.dtype)
     lo, hi = jax.lax.fori_loop(0, 64, halve, (lo, jnp.zeros_like(lo)))
     y = jnp.exp(0.5 * (lo + hi))
     return d * (1.0 / y - 1.0)
@@ -220,6 +236,15 @@ def _frame_outputs(inp, visible, hposes, hcosts, k, pose, lin, num_steps, done,
     )
 
 
+def _frame_axes(markers, w, axes):
+    """`(B,3,3)`: each frame's visible markers' axes (`visible_axes`); computed only when
+    some frame of the batch has hidden markers (a batch-level branch: a fully visible batch
+    pays nothing for it)."""
+    return jax.lax.cond(
+        jnp.any(w <= 0), lambda: jax.vmap(lambda v: visible_axes(markers, v, axes))(w),
+        lambda: jnp.broadcast_to(axes, w.shape[:1] + axes.shape))
+
+
 def _solve_frames(markers, axes, pixels, visible, init, cam, solver, max_steps, gn_steps):
     """All frames of a batch: per-frame outputs stacked on a leading axis."""
     in_axes = None if init is None else (0 if init.batch_shape else None)
@@ -233,7 +258,7 @@ def _solve_frames(markers, axes, pixels, visible, init, cam, solver, max_steps, 
     rel, tiny = ((GN_REL_TOL, GN_ABS_TOL_PX2) if markers.dtype == jnp.float64
                  else (GN_REL_TOL_F32, GN_ABS_TOL_PX2_F32))
     inp = jax.vmap(lambda p, v: _frame_inputs(markers, p, v, cam))(pixels, visible)
-    axes = jax.vmap(lambda v: visible_axes(markers, v, axes))(inp["w"])
+    axes = _frame_axes(markers, inp["w"], axes)
     hyps = jax.vmap(lambda x, v, a, i: _starts(markers, a, x, v, cam, i),
                     in_axes=(0, 0, 0, in_axes))(inp["px"], inp["w"], axes, init)
     hposes, hcosts, k, pose, lin, num_steps, done = solve_from_starts(
@@ -302,7 +327,9 @@ def _solve_batch_all(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
     # times the χ² quantile, e.g. 56 px² at σ = 0.19 px) passed the 100× rule in a call of
     # five good frames.
     frame_dofs = 2.0 * jnp.arange(4, markers.shape[0] + 1, dtype=dtype) - 6.0
-    bounds = f_cost_bound(frame_dofs, jnp.where(chi2_usable, 30.0, total_dof))
+    bounds = jax.lax.cond(
+        chi2_usable, lambda: jnp.full_like(frame_dofs, jnp.inf),
+        lambda: f_cost_bound(frame_dofs, total_dof, max_half_dof=markers.shape[0] - 3))
     bound = bounds[jnp.clip(out["nvis"] - 4, 0, markers.shape[0] - 4)]
     high = high | (~chi2_usable & (total_dof > 0) & (dof > 0) & (out["cost"] > s2 * bound))
     high = high | (out["rms"] > max_rms_px)
@@ -548,7 +575,7 @@ def initial_pose(body: RigidBody, pixels, geometry: XrayGeometry, mask=None,
 def _initial_batch(markers, pixels, visible, cam, gn_steps):
     w = visible.astype(markers.dtype)
     axes = body_axes(markers)
-    axes = jax.vmap(lambda v: visible_axes(markers, v, axes))(w)
+    axes = _frame_axes(markers, w, axes)
     px = jnp.where(visible[..., None], pixels, cam.pp)
     hyps = jax.vmap(lambda x, v, a: _starts(markers, a, x, v, cam, None))(px, w, axes)
     # the refined hypotheses alone (no converging steps): the loop of `solve_sequence`
