@@ -67,12 +67,15 @@ def visible_axes(markers, weights, axes):
     phi = jnp.arccos(jnp.clip(0.5 * det, -1.0, 1.0)) / 3.0
     lam = q + 2.0 * p * jnp.cos(phi + 2.0 * jnp.pi / 3.0)
     rows = [jnp.stack([c[i][j] - (lam if i == j else 0.0) for j in range(3)]) for i in range(3)]
-    cands = jnp.stack([jnp.cross(rows[0], rows[1]), jnp.cross(rows[0], rows[2]),
-                       jnp.cross(rows[1], rows[2])])
-    norms = jnp.sum(cands**2, axis=-1)
-    best = jnp.argmax(norms)
-    found = spread & (norms[best] > 0.0)
-    normal = cands[best] / jnp.sqrt(jnp.where(found, norms[best], 1.0))
+    cands = [jnp.cross(rows[0], rows[1]), jnp.cross(rows[0], rows[2]),
+             jnp.cross(rows[1], rows[2])]
+    norms = [jnp.sum(x**2) for x in cands]
+    take1 = norms[1] > norms[0]
+    normal, size = jnp.where(take1, cands[1], cands[0]), jnp.maximum(norms[0], norms[1])
+    take2 = norms[2] > size
+    normal, size = jnp.where(take2, cands[2], normal), jnp.maximum(size, norms[2])
+    found = spread & (size > 0.0)
+    normal = normal / jnp.sqrt(jnp.where(found, size, 1.0))
     # complete with the body's largest axis made orthogonal (or its second, if parallel)
     first = axes[:, 0] - jnp.dot(axes[:, 0], normal) * normal
     second = axes[:, 1] - jnp.dot(axes[:, 1], normal) * normal
