@@ -398,3 +398,35 @@ def test_batch_loop_matches_the_per_frame_reference(body, tilted_geometry):
         px[12, 1::3] = np.nan
         use = _loop_against_reference(b, px, g, steps, unlimited=b is body)
         assert use.sum() == n - 2
+
+
+def test_visible_axes_from_their_own_executable_match_the_in_graph_ones(body, tilted_geometry):
+    """A concrete call takes each frame's visible beads' axes from a small executable of its
+    own (`_given_axes`: NaN where the body's are used, nothing at all when no usable frame
+    hides a bead); a traced call computes them inside the solve. Both give the same axes (to
+    rounding), on fully visible, 4-, 5- and 3-bead frames and padding."""
+    from diffpose.estimate import _solve
+    from diffpose.estimate._camera import Camera
+    from diffpose.estimate._sop import body_axes
+
+    cam = Camera.from_geometry(tilted_geometry)
+    markers = jnp.asarray(body.markers_mm)
+    visible = np.ones((8, 8), bool)
+    visible[1, :4] = False
+    visible[2, 5:] = False
+    visible[3, 3:] = False  # 3 beads: unusable, the body's axes
+    visible[4] = False  # padding
+    visible = jnp.asarray(visible)
+    axes = body_axes(markers)
+    w = jax.vmap(lambda v: _solve._frame_inputs(markers, jnp.zeros((8, 2)), v, cam)["w"])(
+        visible)
+    inside = _solve._frame_axes(markers, w, axes)
+    given = _solve._given_axes(markers, visible, cam)
+    assert np.all(np.isnan(np.asarray(given)[[0, 3, 4, 5, 6, 7]]))
+    # (to rounding: two executables fuse the arithmetic differently)
+    np.testing.assert_allclose(np.asarray(_solve._frame_axes(markers, w, axes, given)),
+                               np.asarray(inside), rtol=0, atol=1e-12)
+    assert not np.allclose(np.asarray(inside[1]), np.asarray(axes))
+    # no hidden bead in a usable frame: no work, all NaN
+    none = _solve._given_axes(markers, jnp.asarray(np.ones((8, 8), bool)).at[4].set(False), cam)
+    assert np.all(np.isnan(np.asarray(none)))

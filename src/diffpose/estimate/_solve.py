@@ -236,16 +236,41 @@ def _frame_outputs(inp, visible, hposes, hcosts, k, pose, lin, num_steps, done,
     )
 
 
-def _frame_axes(markers, w, axes):
-    """`(B,3,3)`: each frame's visible markers' axes (`visible_axes`); computed only when
-    some frame of the batch has hidden markers (a batch-level branch: a fully visible batch
-    pays nothing for it)."""
+def _frame_axes(markers, w, axes, given=None):
+    """`(B,3,3)`: each frame's visible markers' axes (`visible_axes`).
+
+    `given`: those computed by `_given_axes` (NaN for a frame that uses the body's), so that
+    the solve's own executable does not carry them (~0.25 s of its compile); None (a traced
+    call): computed here, under a batch-level branch on any hidden marker."""
+    if given is not None:
+        return jnp.where(jnp.isnan(given[:, :1, :1]), axes, given)
     return jax.lax.cond(
         jnp.any(w <= 0), lambda: jax.vmap(lambda v: visible_axes(markers, v, axes))(w),
         lambda: jnp.broadcast_to(axes, w.shape[:1] + axes.shape))
 
 
-def _solve_frames(markers, axes, pixels, visible, init, cam, solver, max_steps, gn_steps):
+@eqx.filter_jit
+def _visible_axes_batch(markers, visible, cam):
+    """Per frame, the visible markers' axes where some marker of a usable frame is hidden,
+    NaN elsewhere (`_frame_axes`): a small executable of its own."""
+    zeros = jnp.zeros(visible.shape + (2,), markers.dtype)
+    w = jax.vmap(lambda v: _frame_inputs(markers, zeros[0], v, cam)["w"])(visible)
+    axes = body_axes(markers)
+    found = jax.vmap(lambda v: visible_axes(markers, v, axes))(w)
+    return jnp.where(jnp.all(w > 0, axis=-1)[:, None, None], jnp.nan, found)
+
+
+def _given_axes(markers, visible, cam):
+    """`_visible_axes_batch`, or all NaN (no executable, no work) when no usable frame has
+    a hidden marker: the host decides (a concrete call)."""
+    hidden = jnp.any(~visible, axis=-1) & (jnp.sum(visible, axis=-1) >= 4)
+    if bool(jnp.any(hidden)):
+        return _visible_axes_batch(markers, visible, cam)
+    return jnp.full(visible.shape[:1] + (3, 3), jnp.nan, markers.dtype)
+
+
+def _solve_frames(markers, axes, pixels, visible, init, cam, solver, max_steps, gn_steps,
+                  given_axes=None):
     """All frames of a batch: per-frame outputs stacked on a leading axis."""
     in_axes = None if init is None else (0 if init.batch_shape else None)
     if solver is not None:
@@ -258,7 +283,7 @@ def _solve_frames(markers, axes, pixels, visible, init, cam, solver, max_steps, 
     rel, tiny = ((GN_REL_TOL, GN_ABS_TOL_PX2) if markers.dtype == jnp.float64
                  else (GN_REL_TOL_F32, GN_ABS_TOL_PX2_F32))
     inp = jax.vmap(lambda p, v: _frame_inputs(markers, p, v, cam))(pixels, visible)
-    axes = _frame_axes(markers, inp["w"], axes)
+    axes = _frame_axes(markers, inp["w"], axes, given_axes)
     hyps = jax.vmap(lambda x, v, a, i: _starts(markers, a, x, v, cam, i),
                     in_axes=(0, 0, 0, in_axes))(inp["px"], inp["w"], axes, init)
     hposes, hcosts, k, pose, lin, num_steps, done = solve_from_starts(
@@ -272,8 +297,9 @@ def _solve_batch(markers, pixels, visible, init, cam, sigma_px, max_rms_px, ambi
                  solver, max_steps, gn_steps, keep=None, extent=None):
     """`keep`: None (all frames), an int `k` (the first `k`: drop padding) or "single"
     (frame 0 without its batch axis)."""
+    given = None if solver is not None else _given_axes(markers, visible, cam)
     fit = _solve_batch_all(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
-                           ambiguity_threshold, solver, max_steps, gn_steps, extent)
+                           ambiguity_threshold, solver, max_steps, gn_steps, extent, given)
     if keep is None:
         return fit
     return _take(fit, keep)
@@ -290,9 +316,11 @@ def _take(tree, keep):
 
 @eqx.filter_jit
 def _solve_batch_all(markers, pixels, visible, init, cam, sigma_px, max_rms_px,
-                     ambiguity_threshold, solver, max_steps, gn_steps, extent=None):
+                     ambiguity_threshold, solver, max_steps, gn_steps, extent=None,
+                     given_axes=None):
     axes = body_axes(markers)
-    out = _solve_frames(markers, axes, pixels, visible, init, cam, solver, max_steps, gn_steps)
+    out = _solve_frames(markers, axes, pixels, visible, init, cam, solver, max_steps, gn_steps,
+                        given_axes)
 
     dtype = markers.dtype
     dof = 2.0 * out["nvis"].astype(dtype) - 6.0
@@ -562,9 +590,12 @@ def initial_pose(body: RigidBody, pixels, geometry: XrayGeometry, mask=None,
         # (frames with no visible marker, dropped below): lengths of one bucket share an
         # executable
         flat, visible = _pad_frames(flat, visible, pad)
-    start = _initial_batch(body.markers_mm.astype(flat.dtype), flat, visible,
-                           Camera.from_geometry(geometry, flat.dtype),
-                           jnp.asarray(int(gn_steps), jnp.int32))
+    markers = body.markers_mm.astype(flat.dtype)
+    cam = Camera.from_geometry(geometry, flat.dtype)
+    given = None if _is_traced(flat, visible, body, geometry) else _given_axes(markers, visible,
+                                                                               cam)
+    start = _initial_batch(markers, flat, visible, cam, jnp.asarray(int(gn_steps), jnp.int32),
+                           given)
     if pad:
         start = _take(start, num)
     return Pose(start.quaternion_wxyz.reshape(batch + (4,)),
@@ -572,10 +603,10 @@ def initial_pose(body: RigidBody, pixels, geometry: XrayGeometry, mask=None,
 
 
 @eqx.filter_jit
-def _initial_batch(markers, pixels, visible, cam, gn_steps):
+def _initial_batch(markers, pixels, visible, cam, gn_steps, given_axes=None):
     w = visible.astype(markers.dtype)
     axes = body_axes(markers)
-    axes = _frame_axes(markers, w, axes)
+    axes = _frame_axes(markers, w, axes, given_axes)
     px = jnp.where(visible[..., None], pixels, cam.pp)
     hyps = jax.vmap(lambda x, v, a: _starts(markers, a, x, v, cam, None))(px, w, axes)
     # the refined hypotheses alone (no converging steps): the loop of `solve_sequence`
