@@ -253,8 +253,8 @@ def _frame_axes(markers, w, axes, given=None):
 def _visible_axes_batch(markers, visible, cam):
     """Per frame, the visible markers' axes where some marker of a usable frame is hidden,
     NaN elsewhere (`_frame_axes`): a small executable of its own."""
-    zeros = jnp.zeros(visible.shape + (2,), markers.dtype)
-    w = jax.vmap(lambda v: _frame_inputs(markers, zeros[0], v, cam)["w"])(visible)
+    zeros = jnp.zeros(visible.shape[1:] + (2,), markers.dtype)  # pixels: not used for `w`
+    w = jax.vmap(lambda v: _frame_inputs(markers, zeros, v, cam)["w"])(visible)
     axes = body_axes(markers)
     found = jax.vmap(lambda v: visible_axes(markers, v, axes))(w)
     return jnp.where(jnp.all(w > 0, axis=-1)[:, None, None], jnp.nan, found)

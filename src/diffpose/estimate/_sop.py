@@ -170,7 +170,7 @@ def sop_hypotheses(markers, pixels, weights, cam: Camera, axes):
     )
 
 
-def mirror_pose(pose: Pose, markers, axes, cam: Camera, weights=None) -> Pose:
+def mirror_pose(pose: Pose, markers, axes, cam: Camera, weights) -> Pose:
     """The other member of the planar two-fold ambiguity of `pose` (a starting hypothesis).
 
     A planar layout seen under (weak) perspective projects the same for plane normals `n` and
@@ -180,17 +180,13 @@ def mirror_pose(pose: Pose, markers, axes, cam: Camera, weights=None) -> Pose:
     this returns that pose, to be refined by Gauss–Newton like the scaled-orthographic
     hypotheses (for perspective and non-planar layouts the two minima are only near this
     relation). The plane normal is the axis of least spread (`axes[:, 2]`: the visible
-    markers', `visible_axes`) and the centroid that of the markers with `weights` (all when
-    None). For a well spread 3D body the result is simply a distant pose whose cost is high.
+    markers', `visible_axes`) and the centroid that of the markers with `weights` (0 where
+    hidden). For a well spread 3D body the result is simply a distant pose whose cost is high.
 
     When the pose is face-on (`n ∥ l`) the mirror coincides with it; NaN-free there.
     """
     r = pose.rotation_matrix()
-    if weights is None:
-        num = markers.shape[0]
-        cb = jnp.stack([usum(markers[:, k]) / num for k in range(3)])
-    else:
-        cb = jnp.stack(weighted_spread(markers, weights)[0])
+    cb = jnp.stack(weighted_spread(markers, weights)[0])
     c = r @ cb + pose.translation_mm
     ray = c - cam.source
     ray = ray / jnp.maximum(jnp.linalg.norm(ray), 1e-30)
