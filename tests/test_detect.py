@@ -334,3 +334,53 @@ def test_beads_larger_than_radius_px_are_measured_whole():
         assert len(blobs) == len(pts)
         d = np.linalg.norm(tt.centres_px[0][:, None] - blobs[None], axis=2).min(axis=1)
         assert np.all(d < tol), (radius, np.round(d, 3))
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+@pytest.mark.parametrize("polarity", ["dark", "bright"])
+@pytest.mark.parametrize("median_px", [0, 3])
+def test_integer_images_are_filtered_as_integers_with_the_float_result(dtype, polarity,
+                                                                       median_px):
+    """uint8/uint16 images take the median and the top-hat's opening on the integers (dark
+    beads as `max − x`); the bright image, its residual and every detection are exactly those
+    of the same image given as float32."""
+    from diffpose.images._filters import _bright_tophat
+
+    img, pts = _beads_on_hard_bands(4)
+    if polarity == "bright":
+        img = 255 - img
+    img = img.astype(dtype) * (1 if dtype == np.uint8 else 173)  # uint16: up to ~44,000
+    sign = -1.0 if polarity == "dark" else 1.0
+    for radius in (0, 2, 5):
+        b_int, r_int = _bright_tophat(img, sign, median_px, radius)
+        b_flt, r_flt = _bright_tophat(img.astype(np.float32), sign, median_px, radius)
+        assert b_int.dtype == r_int.dtype == np.float32
+        np.testing.assert_array_equal(b_int, b_flt)
+        np.testing.assert_array_equal(r_int, r_flt)
+    params = DetectionParams(polarity=polarity, median_px=median_px)
+    pred = pts + np.random.default_rng(1).normal(0.0, 1.0, pts.shape)
+    a = detect_markers(img, pred, 2.5, params=params)
+    b = detect_markers(img.astype(np.float32), pred, 2.5, params=params)
+    assert a.num_found >= 5
+    for field in ("centroids_px", "found", "area_px", "mean_intensity", "score", "reason"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+    np.testing.assert_array_equal(detect_blobs(img, 2.5, params=params),
+                                  detect_blobs(img.astype(np.float32), 2.5, params=params))
+
+
+@pytest.mark.parametrize("ksize", [9, 17])
+def test_log_on_the_window_cores_equals_the_log_of_the_whole_mosaic(ksize):
+    """`_window_group` filters only each window's core (the window and the kernel's reach)
+    cut out of the mosaic; inside the windows that is the same numbers as the whole mosaic's
+    LoG."""
+    from diffpose.images._detect import _cores, _log_filter
+
+    k, s, m = 5, 21, ksize // 2 + 7
+    big = s + 2 * m
+    mosaic = np.random.default_rng(ksize).normal(100.0, 20.0, (big, k * big)).astype(np.float32)
+    whole = _log_filter(mosaic, ksize, 2.2).reshape(big, k, big)[m:m + s, :, m:m + s]
+    hk = ksize // 2
+    core = s + 2 * hk
+    part = _log_filter(_cores(mosaic, k, big, m - hk, core), ksize, 2.2)
+    part = part.reshape(core, k, core)[hk:hk + s, :, hk:hk + s]
+    np.testing.assert_array_equal(part, whole)

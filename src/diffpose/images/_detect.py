@@ -40,13 +40,13 @@ from ._detect_params import DetectionParams, Detections
 from ._filters import (
     _FIT_MARGIN,
     _as_image,
+    _bright_tophat,
     _fit_centroids,
     _gather,
     _line_opening,
     _log_filter,
     _radii,
     _refine_centroids,
-    _tophat,
     log_kernel,
 )
 
@@ -144,24 +144,39 @@ def _split_components(num, labels, stats, resp, radii_px, s: int):
     return nxt, labels, stats
 
 
-def _window_mosaic(img, sign, r0, c0, size: int, median_px: int):
+def _window_mosaic(img, sign, r0, c0, size: int, median_px: int, tophat_px: int = 0):
     """Square `size` patches of `img` with top-left corners `(r0, c0)` (indices clipped at the
-    border, i.e. replicated), beads made bright (`sign`), laid side by side in one float32
-    mosaic `(size, k · size)`, median-filtered when `median_px`."""
-    patches = _gather(img, r0, c0, size).astype(np.float32)
-    if sign < 0:
-        np.negative(patches, out=patches)
-    mosaic = np.ascontiguousarray(patches.transpose(1, 0, 2).reshape(size, -1))
-    if median_px:
-        mosaic = cv2.medianBlur(mosaic, median_px)
-    return mosaic
+    border, i.e. replicated), laid side by side in one mosaic `(size, k · size)`: the beads
+    made bright (`sign`), median-filtered when `median_px`, as float32, and its top-hat
+    residual by a disc of `tophat_px` (the same array when 0): `(bright, residual)`
+    (`_bright_tophat`: integer images are filtered as integers)."""
+    mosaic = np.empty((size, r0.shape[0], size), img.dtype)
+    _gather(img, r0, c0, size, out=mosaic.transpose(1, 0, 2))
+    mosaic = mosaic.reshape(size, -1)
+    return _bright_tophat(mosaic, sign, median_px, tophat_px)
+
+
+def _cores(mosaic, k: int, big: int, off: int, size: int):
+    """The `size²` squares at offset `off` of the `k` windows of a `(big, k · big)` mosaic,
+    laid side by side in a `(size, k · size)` mosaic of their own."""
+    return np.ascontiguousarray(
+        mosaic.reshape(big, k, big)[off:off + size, :, off:off + size].reshape(size, -1))
+
+
+def _row_median(a):
+    """`np.median(a, axis=1)`; for an odd row length the middle element by one partition
+    (the same number, half the time)."""
+    n = a.shape[1]
+    if n % 2 == 0:
+        return np.median(a, axis=1)
+    return np.partition(a, n // 2, axis=1)[:, n // 2]
 
 
 def _noise_floor(resp, min_snr: float):
     """Per row of `resp (k, p)`: its median plus `min_snr` robust SDs (`robust_sigma`, taken
     about the same median)."""
-    med = np.median(resp, axis=1)
-    mad = MAD_TO_SIGMA * np.median(np.abs(resp - med[:, None]), axis=1)
+    med = _row_median(resp)
+    mad = MAD_TO_SIGMA * _row_median(np.abs(resp - med[:, None]))
     return med + min_snr * np.maximum(mad, 1e-12)
 
 
@@ -195,24 +210,34 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
     off = np.arange(-m, s + m)
     cc = c0[:, None] + off[None, :]
     rr = r0[:, None] + off[None, :]
-    mosaic = _window_mosaic(img, sign, r0 - m, c0 - m, big, params.median_px)
+    mosaic, residual = _window_mosaic(img, sign, r0 - m, c0 - m, big, params.median_px, th)
     patches = mosaic.reshape(big, k, big).transpose(1, 0, 2)
-    residual = _tophat(mosaic, th)
+    # the LoG and the blur below run on the windows' cores only (the window and the kernel's
+    # reach: 45 % of the mosaic for the knee's beads); every pixel kept sees the same
+    # neighbours as in the whole mosaic, so the responses are the same numbers
+    hk = ksize // 2
+    core = s + 2 * hk
+
+    def in_core(a):
+        return _cores(a, k, big, m - hk, core)
+
+    def window(a):
+        return a.reshape(core, k, core).transpose(1, 0, 2)[:, hk:hk + s, hk:hk + s]
+
     if lines:
         # the significance floor stays that of the first pass (the window with its bands):
         # the band-free residual's own noise level is so low that the bands' digitised
         # edges and crossings would pass it
-        first = _log_filter(residual, ksize, params.log_sigma_px)
-        first = first.reshape(big, k, big).transpose(1, 0, 2)[:, m:m + s, m:m + s]
+        first = window(_log_filter(in_core(residual), ksize, params.log_sigma_px))
         residual = residual - _line_opening(residual, lines)
-    resp = _log_filter(residual, ksize, params.log_sigma_px)
-    resp = resp.reshape(big, k, big).transpose(1, 0, 2)[:, m:m + s, m:m + s]
+    res_core = in_core(residual)
+    resp = window(_log_filter(res_core, ksize, params.log_sigma_px))
     if th:
         # maxima that separate overlapping beads: the residual smoothed at the bead's own
         # scale (the LoG's σ is tuned for larger beads and merges close pairs)
-        sharp = cv2.GaussianBlur(residual, (0, 0), max(_SPLIT_BLUR * float(radii.max()), 0.6),
-                                 borderType=cv2.BORDER_REPLICATE)
-        sharp = sharp.reshape(big, k, big).transpose(1, 0, 2)[:, m:m + s, m:m + s]
+        sharp = window(cv2.GaussianBlur(res_core, (0, 0),
+                                        max(_SPLIT_BLUR * float(radii.max()), 0.6),
+                                        borderType=cv2.BORDER_REPLICATE))
     win = patches[:, m:m + s, m:m + s]
     inside = (((rr[:, m:m + s] >= 0) & (rr[:, m:m + s] < rows))[:, :, None]
               & ((cc[:, m:m + s] >= 0) & (cc[:, m:m + s] < cols))[:, None, :])
@@ -254,23 +279,27 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
         sv = np.full((s, k, s + 1), -np.inf, np.float32)
         sv[:, :, :s] = sharp.transpose(1, 0, 2)
         num, labels, stats = _split_components(num, labels, stats, sv.reshape(s, -1), radii, s)
+    # the sums below run over the components' pixels only (label 0, the background, is not
+    # used): the same additions in the same order as over the whole mosaic
     flat = cast("npt.NDArray[np.int32]", labels).ravel()  # CV_32S labels
+    fg = np.flatnonzero(flat)
+    lab = flat[fg]
     owner = (stats[1:, 0] // (s + 1)).astype(np.int64)  # each component's window
     vals = np.zeros((s, k, s + 1), np.float32)
     vals[:, :, :s] = win.transpose(1, 0, 2)
-    vals = vals.ravel()
+    vals = vals.ravel()[fg]
     if lines:  # centroid weights: the bead above the band, not the band
         wv = np.zeros((s, k, s + 1), np.float32)
         wv[:, :, :s] = residual.reshape(big, k, big)[m:m + s, :, m:m + s]
-        wv = wv.ravel()
+        wv = wv.ravel()[fg]
         # a bead stands above the band by a good part of its whole contrast in the window;
         # the cap that the openings leave of a large blob (a dome with a top narrower than
         # the segments) or of a band's digitised edge is a small part of what it sits on
         base = np.median(win.reshape(k, -1), axis=1)
         top_line = np.full(num, -np.inf, np.float32)
-        np.maximum.at(top_line, flat, wv)
+        np.maximum.at(top_line, lab, wv)
         top_raw = np.full(num, -np.inf, np.float32)
-        np.maximum.at(top_raw, flat, vals)
+        np.maximum.at(top_raw, lab, vals)
         stands = top_line[1:] >= _STAND_FRAC * (top_raw[1:] - base[owner])
     else:
         wv = vals
@@ -278,7 +307,7 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
     # significance: a component's peak LoG response must stand `min_snr` robust SDs above the
     # window's typical response (pure noise or smooth anatomy otherwise yields "beads")
     peak_resp = np.full(num, -np.inf, np.float32)
-    np.maximum.at(peak_resp, flat, rv.ravel())
+    np.maximum.at(peak_resp, lab, rv.ravel()[fg])
     # (pixels outside the image count as 0, the zero-sum kernel's response to a flat level)
     floor = _noise_floor(np.where(inside, first if lines else resp, 0.0).reshape(k, -1),
                          params.min_snr)
@@ -286,18 +315,17 @@ def _window_group(img, sign, centres, radii, params: DetectionParams, s: int, ks
         floor = np.maximum(_noise_floor(np.where(inside, resp, 0.0).reshape(k, -1),
                                         params.min_snr), _FLOOR_FRAC * floor)
     mins = np.full(num, np.inf, np.float32)
-    np.minimum.at(mins, flat, wv)
-    wts = (wv - mins[flat]).astype(np.float64)
-    # image coordinates of every mosaic pixel
-    col_in = np.tile(np.arange(s + 1), k)
-    owner_col = np.repeat(np.arange(k), s + 1)
-    gu = np.broadcast_to((c0[owner_col] + col_in).astype(np.float64), (s, k * (s + 1))).ravel()
-    gv = np.broadcast_to((r0[:, None] + np.arange(s)[None, :]).T[:, owner_col].astype(
-        np.float64), (s, k * (s + 1))).ravel()
-    sw = np.bincount(flat, wts, num)[1:]
-    su = np.bincount(flat, wts * gu, num)[1:]
-    sv = np.bincount(flat, wts * gv, num)[1:]
-    smean = np.bincount(flat, vals, num)[1:]
+    np.minimum.at(mins, lab, wv)
+    wts = (wv - mins[lab]).astype(np.float64)
+    # image coordinates of the components' pixels
+    row, col = np.divmod(fg, k * (s + 1))
+    owner_px, col_in = np.divmod(col, s + 1)
+    gu = (c0[owner_px] + col_in).astype(np.float64)
+    gv = (r0[owner_px] + row).astype(np.float64)
+    sw = np.bincount(lab, wts, num)[1:]
+    su = np.bincount(lab, wts * gu, num)[1:]
+    sv = np.bincount(lab, wts * gv, num)[1:]
+    smean = np.bincount(lab, vals, num)[1:]
     x, y, w, h, area = (stats[1:, q].astype(np.float64) for q in range(5))
     left = c0[owner] + (x - owner * (s + 1))
     top = r0[owner] + y
@@ -339,8 +367,7 @@ def _fit_lined(img, sign, uv, radii, params: DetectionParams):
     big = 2 * half + 1
     cu = np.rint(uv[:, 0]).astype(np.int64)
     cv = np.rint(uv[:, 1]).astype(np.int64)
-    mosaic = _window_mosaic(img, sign, cv - half, cu - half, big, params.median_px)
-    residual = _tophat(mosaic, th)
+    _, residual = _window_mosaic(img, sign, cv - half, cu - half, big, params.median_px, th)
     residual = residual - _line_opening(residual, lines)
     at = np.stack([uv[:, 0] - cu + half + np.arange(k) * big, uv[:, 1] - cv + half], axis=1)
     fit = _fit_centroids(residual, 1.0, at, radii, split=True)
@@ -566,13 +593,9 @@ def _detect_scored(image, radius_px, *, params=None, min_contrast=6.0, max_blobs
     img = _as_image(image)
     radius = float(_radii(radius_px, 1, img.shape)[0])
     sign = -1.0 if params.polarity == "dark" else 1.0
-    img_p = img.astype(np.float32)
-    if sign < 0:
-        np.negative(img_p, out=img_p)
-    if params.median_px:
-        img_p = cv2.medianBlur(img_p, params.median_px)
     ksize = params.kernel_size_for(radius)
-    resp = _log_filter(_tophat(img_p, params.tophat_for(radius)), ksize, params.log_sigma_px)
+    _, residual = _bright_tophat(img, sign, params.median_px, params.tophat_for(radius))
+    resp = _log_filter(residual, ksize, params.log_sigma_px)
     if mask is not None:
         mask = np.asarray(mask, bool)
         if mask.shape != img.shape:

@@ -128,12 +128,53 @@ def _tophat(img: np.ndarray, radius: int) -> np.ndarray:
     real context around what they use."""
     if radius <= 0:
         return img
+    opened = cv2.morphologyEx(img, cv2.MORPH_OPEN, _disc(radius),
+                              borderType=cv2.BORDER_REPLICATE)
+    return img - opened
+
+
+def _disc(radius: int) -> np.ndarray:
+    """OpenCV's elliptical structuring element of `radius` px (cached)."""
     se = _DISCS.get(radius)
     if se is None:
         se = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
         _DISCS[radius] = se
-    opened = cv2.morphologyEx(img, cv2.MORPH_OPEN, se, borderType=cv2.BORDER_REPLICATE)
-    return img - opened
+    return se
+
+
+# unsigned integer images whose median and opening run on the integers (`_bright_tophat`)
+_INT_TOP = {np.dtype(np.uint8): 255, np.dtype(np.uint16): 65535}
+
+
+def _bright_tophat(img: np.ndarray, sign: float, median_px: int, radius: int):
+    """`img` (2D, any dtype) with the beads made bright (`sign` −1: dark beads), median-filtered
+    when `median_px`, as float32, and its top-hat residual (`_tophat`; the same array when
+    `radius` is 0): `(bright, residual)`.
+
+    For uint8 and uint16 images the median and the opening run on the integers, with dark
+    beads made bright as `max − x` (2–3.5× faster than on float32 in OpenCV). That is exactly
+    the float result: the median and the opening commute with `x → c − x` up to the constant,
+    which the residual cancels and `bright` subtracts again, and integers below 2²⁴ are exact
+    in float32."""
+    top = _INT_TOP.get(img.dtype)
+    if top is not None and (not median_px or img.dtype == np.uint8 or median_px in (3, 5)):
+        y = img if sign > 0 else (top - img).astype(img.dtype)
+        if median_px:
+            y = cv2.medianBlur(np.ascontiguousarray(y), median_px)
+        bright = y.astype(np.float32)
+        if sign < 0:
+            bright -= np.float32(top)
+        if radius <= 0:
+            return bright, bright
+        opened = cv2.morphologyEx(y, cv2.MORPH_OPEN, _disc(radius),
+                                  borderType=cv2.BORDER_REPLICATE)
+        return bright, (y - opened).astype(np.float32)
+    bright = img.astype(np.float32)
+    if sign < 0:
+        np.negative(bright, out=bright)
+    if median_px:
+        bright = cv2.medianBlur(bright, median_px)
+    return bright, _tophat(bright, radius)
 
 
 def _as_image(image) -> np.ndarray:
@@ -170,12 +211,14 @@ def _radii(radius_px, n: int, shape=None) -> np.ndarray:
     return r
 
 
-def _gather(img, r0, c0, size: int) -> np.ndarray:
+def _gather(img, r0, c0, size: int, out=None) -> np.ndarray:
     """`(k, size, size)` patches with top-left corners `(r0, c0)`; indices outside the image
-    are clipped (the border pixel is repeated). Interior patches are plain slices."""
+    are clipped (the border pixel is repeated). Interior patches are plain slices. `out`: a
+    `(k, size, size)` array (or view) of `img`'s dtype to fill."""
     rows, cols = img.shape
     k = r0.shape[0]
-    out = np.empty((k, size, size), img.dtype)
+    if out is None:
+        out = np.empty((k, size, size), img.dtype)
     interior = (r0 >= 0) & (c0 >= 0) & (r0 + size <= rows) & (c0 + size <= cols)
     for q in range(k):
         if interior[q]:
@@ -338,6 +381,8 @@ def _fit_centroids(img, sign: float, uv: np.ndarray, radius: np.ndarray, iters: 
     p[:, 6] = np.log(np.maximum(radius / 1.5, 0.5))
     p[:, 7] = 0.3
 
+    wx, wy, wz = w * x, w * y, w * z
+
     def resid_jac(p):
         s2 = np.exp(2.0 * p[:, 6])[:, None]
         beta = np.exp(p[:, 7:8])
@@ -346,18 +391,20 @@ def _fit_centroids(img, sign: float, uv: np.ndarray, radius: np.ndarray, iters: 
         lq = np.log(q)
         qb = np.exp(beta * lq)  # q ** β (exp and log: ~2x faster than the power)
         g = np.exp(-qb)
-        ag = p[:, 3:4] * g
-        r = w * (p[:, 0:1] + p[:, 1:2] * x + p[:, 2:3] * y + ag - z)
-        dq = w * ag * beta * qb / q  # −∂(A g)/∂q, masked
+        wg = w * g
+        r = p[:, 0:1] * w + p[:, 1:2] * wx + p[:, 2:3] * wy + p[:, 3:4] * wg - wz
+        wab = wg * (p[:, 3:4] * beta) * qb  # w A β q^β g
+        dq = wab / q  # −∂(A g)/∂q, masked
+        dqs = dq / s2
         jac = np.empty((k, 8, x.shape[1]))  # parameter-major: fast batched products
         jac[:, 0] = w
-        jac[:, 1] = w * x
-        jac[:, 2] = w * y
-        jac[:, 3] = w * g
-        jac[:, 4] = dq * dx / s2
-        jac[:, 5] = dq * dy / s2
-        jac[:, 6] = dq * 2.0 * q
-        jac[:, 7] = -w * ag * qb * lq * beta
+        jac[:, 1] = wx
+        jac[:, 2] = wy
+        jac[:, 3] = wg
+        jac[:, 4] = dqs * dx
+        jac[:, 5] = dqs * dy
+        jac[:, 6] = 2.0 * wab
+        jac[:, 7] = -wab * lq
         return r, jac
 
     lam = np.full(k, 1e-3)

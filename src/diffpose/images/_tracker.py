@@ -101,7 +101,8 @@ class _Tracker:
         d = np.where(np.isfinite(depth) & (depth > 1e-3), depth, np.nan)
         if not np.any(np.isfinite(d)):
             d = np.full_like(d, f * self.spacing)  # no depth known: the detector plane
-        d = np.where(np.isfinite(d), d, np.nanmedian(d))
+        if not np.all(np.isfinite(d)):
+            d = np.where(np.isfinite(d), d, np.nanmedian(d))
         cap = np.minimum(np.maximum(self.params.max_magnification * st.radius_mm
                                     / self.spacing, 3.0), self.r_max)
         return np.clip(st.radius_mm * f / d, 0.5, cap)
