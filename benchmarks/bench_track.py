@@ -1,5 +1,5 @@
-"""End-to-end tracking throughput: 2 bodies × 8 beads on 1000 × 1000 frames (issue target:
-≥ 200 frames/s after compilation on this 2-core CPU).
+"""End-to-end tracking throughput: 2 bodies × 8 beads on 1000 × 1000 frames (targets after
+compilation on this 2-core CPU: issue 4 ≥ 200 frames/s, issue 13 ≥ 500).
 
 Measured in one process, after a warm-up call that compiles everything:
 

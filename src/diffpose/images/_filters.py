@@ -359,7 +359,8 @@ def _fit_centroids(img, sign: float, uv: np.ndarray, radius: np.ndarray, iters: 
         patch = np.stack([cv2.medianBlur(q, median_px) for q in patch])
     # only the pixels of the largest disc (the square's corners never take part)
     oy, ox = np.meshgrid(off, off, indexing="ij")
-    keep = (ox * ox + oy * oy).ravel() <= (h + 0.5) ** 2
+    # (a start is up to 0.71 px from its rounded centre: the largest disc reaches this far)
+    keep = (ox * ox + oy * oy).ravel() <= (float(radius.max()) + _FIT_MARGIN + 0.75) ** 2
     oy, ox = oy.ravel()[keep], ox.ravel()[keep]
     z = sign * patch.reshape(k, -1)[:, keep].astype(np.float64)
     jj = cu[:, None] + ox[None, :]
