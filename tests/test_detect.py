@@ -384,3 +384,23 @@ def test_log_on_the_window_cores_equals_the_log_of_the_whole_mosaic(ksize):
     part = _log_filter(_cores(mosaic, k, big, m - hk, core), ksize, 2.2)
     part = part.reshape(core, k, core)[hk:hk + s, :, hk:hk + s]
     np.testing.assert_array_equal(part, whole)
+
+
+def test_integer_images_as_views_read_only_and_jax_arrays_give_the_same_detections():
+    """The integer path hands the caller's array to OpenCV without a float copy: strided and
+    Fortran-ordered views, read-only arrays and JAX arrays must give the same blobs."""
+    import jax.numpy as jnp
+
+    img, pts = _beads_on_hard_bands(2)
+    params = DetectionParams(polarity="dark")
+    ref = detect_blobs(img, 2.5, params=params)
+    ref_d = detect_markers(img, pts, 2.5, params=params)
+    wide = np.zeros((img.shape[0], 2 * img.shape[1]), np.uint8)
+    wide[:, ::2] = img
+    ro = img.copy()
+    ro.setflags(write=False)
+    for im in (wide[:, ::2], np.asfortranarray(img), ro, jnp.asarray(img)):
+        np.testing.assert_array_equal(detect_blobs(im, 2.5, params=params), ref)
+        d = detect_markers(im, pts, 2.5, params=params)
+        np.testing.assert_array_equal(d.centroids_px, ref_d.centroids_px)
+    assert ref_d.num_found >= 5 and len(ref) >= 5
