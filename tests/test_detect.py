@@ -391,16 +391,17 @@ def test_integer_images_as_views_read_only_and_jax_arrays_give_the_same_detectio
     Fortran-ordered views, read-only arrays and JAX arrays must give the same blobs."""
     import jax.numpy as jnp
 
-    img, pts = _beads_on_hard_bands(2)
-    params = DetectionParams(polarity="dark")
-    ref = detect_blobs(img, 2.5, params=params)
-    ref_d = detect_markers(img, pts, 2.5, params=params)
-    wide = np.zeros((img.shape[0], 2 * img.shape[1]), np.uint8)
-    wide[:, ::2] = img
-    ro = img.copy()
-    ro.setflags(write=False)
-    for im in (wide[:, ::2], np.asfortranarray(img), ro, jnp.asarray(img)):
-        np.testing.assert_array_equal(detect_blobs(im, 2.5, params=params), ref)
-        d = detect_markers(im, pts, 2.5, params=params)
-        np.testing.assert_array_equal(d.centroids_px, ref_d.centroids_px)
-    assert ref_d.num_found >= 5 and len(ref) >= 5
+    dark, pts = _beads_on_hard_bands(2)
+    for polarity, img in (("dark", dark), ("bright", 255 - dark)):
+        params = DetectionParams(polarity=polarity)
+        ref = detect_blobs(img, 2.5, params=params)
+        ref_d = detect_markers(img, pts, 2.5, params=params)
+        wide = np.zeros((img.shape[0], 2 * img.shape[1]), np.uint8)
+        wide[:, ::2] = img
+        ro = img.copy()
+        ro.setflags(write=False)
+        for im in (wide[:, ::2], np.asfortranarray(img), ro, jnp.asarray(img)):
+            np.testing.assert_array_equal(detect_blobs(im, 2.5, params=params), ref)
+            d = detect_markers(im, pts, 2.5, params=params)
+            np.testing.assert_array_equal(d.centroids_px, ref_d.centroids_px)
+        assert ref_d.num_found >= 5 and len(ref) >= 5

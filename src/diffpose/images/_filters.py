@@ -158,7 +158,7 @@ def _bright_tophat(img: np.ndarray, sign: float, median_px: int, radius: int):
     in float32."""
     top = _INT_TOP.get(img.dtype)
     if top is not None and (not median_px or img.dtype == np.uint8 or median_px in (3, 5)):
-        y = img if sign > 0 else (top - img).astype(img.dtype)
+        y = img if sign > 0 else (top - img).astype(img.dtype, copy=False)
         if median_px:
             y = cv2.medianBlur(np.ascontiguousarray(y), median_px)
         bright = y.astype(np.float32)
