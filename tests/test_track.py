@@ -219,3 +219,42 @@ def test_recovers_a_body_that_comes_back_turned(knee):
     ok = st <= TrackStatus.REDETECTED
     assert np.all(np.abs((err @ np.asarray(seq.geometry.detector_frame()).T)[ok, :2]) < 0.2)
     assert np.all(tr.status["femur"] <= TrackStatus.REDETECTED)
+
+
+def test_clicked_start_needs_no_initial_pose_and_falls_back_to_it(knee, monkeypatch):
+    """The clicked first frame starts from OpenCV's SQPnP (no `initial_pose` executable to
+    compile); where SQPnP fails, from `initial_pose`: the same track either way."""
+    from diffpose.images import _tracker
+
+    seq, frames, _, clicks = knee
+    frames = frames[:12]
+    ref = track(frames, seq.bodies, seq.geometry, clicks, fps=seq.fps)
+
+    def no_initial_pose(*args, **kwargs):
+        raise AssertionError("initial_pose called for clicked beads")
+
+    with monkeypatch.context() as m:
+        m.setattr(_tracker, "initial_pose", no_initial_pose)
+        tr = track(frames, seq.bodies, seq.geometry, clicks, fps=seq.fps)
+    calls = []
+    real = _tracker.initial_pose
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    def failing_pnp(*args, **kwargs):
+        raise cv2.error("no pose")
+
+    with monkeypatch.context() as m:
+        m.setattr(_tracker, "initial_pose", counted)
+        m.setattr(_tracker.cv2, "solvePnP", failing_pnp)
+        fallback = track(frames, seq.bodies, seq.geometry, clicks, fps=seq.fps)
+    assert calls
+    for other in (tr, fallback):
+        for name in ref.names:
+            np.testing.assert_array_equal(other.status[name], ref.status[name])
+            np.testing.assert_allclose(np.asarray(other.poses[name].translation_mm),
+                                       np.asarray(ref.poses[name].translation_mm), atol=1e-6)
+            np.testing.assert_allclose(other.centroids_px[name], ref.centroids_px[name],
+                                       atol=1e-9)

@@ -13,6 +13,7 @@ import math
 import warnings
 from typing import cast
 
+import cv2
 import numpy as np
 
 from ..estimate import initial_pose
@@ -334,13 +335,42 @@ class _Tracker:
         st.area = np.where(ok, det.area_px, st.area)
         st.intensity = np.where(ok, det.mean_intensity, st.intensity)
 
+    def _pnp_start(self, st, ideal, use):
+        """A start pose from ideal pixels `ideal (n,2)` of the beads in `use` by OpenCV's
+        SQPnP (no compilation: the clicked first frame needs no `initial_pose` executable),
+        as world `(quat, trans)`; None where it fails or the detector frame is not a proper
+        rotation (OpenCV's camera is right-handed). The registration refines it."""
+        if np.count_nonzero(use) < 4 or np.linalg.det(self.solver.frame) < 0.5:
+            return None
+        fu, fv = np.broadcast_to(np.asarray(self.solver.f, np.float64), (2,))
+        cam = np.array([[fu, 0.0, self.solver.pp[0]], [0.0, fv, self.solver.pp[1]],
+                        [0.0, 0.0, 1.0]])
+        try:
+            ok, rvec, tvec = cv2.solvePnP(
+                np.ascontiguousarray(st.markers[use], np.float64).reshape(-1, 1, 3),
+                np.ascontiguousarray(ideal[use], np.float64).reshape(-1, 1, 2), cam, None,
+                flags=cv2.SOLVEPNP_SQPNP)
+        except cv2.error:
+            return None
+        if not ok or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
+            return None
+        r_cam = cv2.Rodrigues(rvec)[0]
+        frame = self.solver.frame
+        rot = frame.T @ r_cam
+        trans = frame.T @ np.asarray(tvec, np.float64).ravel() + self.solver.source
+        return _quat_from_matrix(rot), trans
+
     def _click_fit(self, st, clicks, use):
         """Provisional pose from the clicks in `use`: the registration result and every
-        bead's distance (px) from its click (NaN where no click), or (None, None)."""
+        bead's distance (px) from its click (NaN where no click), or (None, None). Started
+        from SQPnP (`_pnp_start`), else from `initial_pose`."""
         px = np.where(use[:, None], clicks, np.nan)
-        pose0 = initial_pose(st.body, self.to_ideal(px), self.geometry, mask=use)
-        q0 = np.asarray(pose0.quaternion_wxyz)
-        t0 = np.asarray(pose0.translation_mm)
+        ideal = self.to_ideal(px)
+        start = self._pnp_start(st, ideal, use & np.all(np.isfinite(ideal), axis=1))
+        if start is None:
+            pose0 = initial_pose(st.body, ideal, self.geometry, mask=use)
+            start = (np.asarray(pose0.quaternion_wxyz), np.asarray(pose0.translation_mm))
+        q0, t0 = start
         if not (np.all(np.isfinite(q0)) and np.all(np.isfinite(t0))):
             return None, None
         r = self.register([st], {st.name: q0}, {st.name: t0}, {st.name: px})[st.name]
