@@ -251,7 +251,23 @@ def test_clicked_start_needs_no_initial_pose_and_falls_back_to_it(knee, monkeypa
         m.setattr(_tracker.cv2, "solvePnP", failing_pnp)
         fallback = track(frames, seq.bodies, seq.geometry, clicks, fps=seq.fps)
     assert calls
-    for other in (tr, fallback):
+    # wrong SQPnP starts (three times as far from the source; behind it): the registration
+    # from them leaves the clicks unfitted, so initial_pose's fit is taken instead of
+    # dropping clicks or refusing the first frame
+    real_start = _tracker._Tracker._pnp_start
+    src = np.asarray(seq.geometry.source_mm)
+
+    def wrong_start(self, st, ideal, use):
+        q, t = real_start(self, st, ideal, use)
+        return q, src + 3.0 * (t - src)
+
+    with monkeypatch.context() as m:
+        m.setattr(_tracker._Tracker, "_pnp_start", wrong_start)
+        m.setattr(_tracker, "initial_pose", counted)
+        calls.clear()
+        wrong = track(frames, seq.bodies, seq.geometry, clicks, fps=seq.fps)
+    assert calls
+    for other in (tr, fallback, wrong):
         for name in ref.names:
             np.testing.assert_array_equal(other.status[name], ref.status[name])
             np.testing.assert_allclose(np.asarray(other.poses[name].translation_mm),

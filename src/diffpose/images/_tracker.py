@@ -24,6 +24,15 @@ from ._track_inputs import _angle_deg, _matrix_from_quat, _quat_from_matrix, _ro
 from ._track_result import InitialPositionWarning, TrackingParams, TrackStatus
 
 
+def _worst(fit, use) -> float:
+    """The largest distance (px) of a used click from a `_click_fit` result's projection
+    (inf without a fit or a finite distance)."""
+    if fit[0] is None:
+        return math.inf
+    d = fit[1][use & np.isfinite(fit[1])]
+    return float(d.max()) if d.size else math.inf
+
+
 class _BodyState:
     """What the loop remembers of one body."""
 
@@ -363,13 +372,26 @@ class _Tracker:
     def _click_fit(self, st, clicks, use):
         """Provisional pose from the clicks in `use`: the registration result and every
         bead's distance (px) from its click (NaN where no click), or (None, None). Started
-        from SQPnP (`_pnp_start`), else from `initial_pose`."""
+        from SQPnP (`_pnp_start`); from `initial_pose` where SQPnP fails or its fit leaves a
+        click beyond `click_tolerance_px` (the better of the two fits is kept then), so that
+        a start SQPnP gets wrong costs a compile, not a rejected click."""
         px = np.where(use[:, None], clicks, np.nan)
         ideal = self.to_ideal(px)
-        start = self._pnp_start(st, ideal, use & np.all(np.isfinite(ideal), axis=1))
+        fit = self._fit_from(st, clicks, px,
+                             self._pnp_start(st, ideal, use & np.all(np.isfinite(ideal), axis=1)))
+        if _worst(fit, use) <= self.params.click_tolerance_px:
+            return fit
+        pose0 = initial_pose(st.body, ideal, self.geometry, mask=use)
+        other = self._fit_from(st, clicks, px, (np.asarray(pose0.quaternion_wxyz),
+                                                np.asarray(pose0.translation_mm)))
+        if other[0] is None:
+            return fit
+        return fit if fit[0] is not None and _worst(fit, use) <= _worst(other, use) else other
+
+    def _fit_from(self, st, clicks, px, start):
+        """`_click_fit`'s registration from `start` `(quat, trans)` (or None)."""
         if start is None:
-            pose0 = initial_pose(st.body, ideal, self.geometry, mask=use)
-            start = (np.asarray(pose0.quaternion_wxyz), np.asarray(pose0.translation_mm))
+            return None, None
         q0, t0 = start
         if not (np.all(np.isfinite(q0)) and np.all(np.isfinite(t0))):
             return None, None
