@@ -274,3 +274,26 @@ def test_clicked_start_needs_no_initial_pose_and_falls_back_to_it(knee, monkeypa
                                        np.asarray(ref.poses[name].translation_mm), atol=1e-6)
             np.testing.assert_allclose(other.centroids_px[name], ref.centroids_px[name],
                                        atol=1e-9)
+
+
+@pytest.mark.parametrize("mirror", [False, True])
+def test_sqpnp_start_recovers_the_pose_in_any_detector_frame(mirror):
+    """The clicked start's SQPnP pose (`_Tracker._pnp_start`) is the true pose from exact
+    pixels, with the detector read out mirrored too (`geometry_to_camera_matrix`'s proper
+    rotation with a negative focal length)."""
+    from diffpose.images._tracker import _BodyState, _Tracker
+
+    rng = np.random.default_rng(3)
+    rot = np.asarray(dp.Pose.from_rotvec(rng.normal(0, 0.4, 3), np.zeros(3)).rotation_matrix())
+    u, v, n = rot[:, 0], rot[:, 1], -rot[:, 2] if mirror else rot[:, 2]
+    source = -900.0 * n
+    geometry = dp.XrayGeometry(source, source + 1100.0 * n - 100.0 * u - 80.0 * v, u, v,
+                               np.array([0.2, 0.2]), (1000, 1000))
+    assert (np.linalg.det(np.asarray(geometry.detector_frame())) < 0) == mirror
+    body = dp.RigidBody(rng.uniform(-30, 30, (6, 3)))
+    truth = dp.Pose.from_rotvec(np.array([0.3, -0.2, 0.5]), np.array([5.0, -3.0, 0.0]))
+    px = np.asarray(dp.project(geometry, truth.apply(body.markers_mm)))
+    tracker = _Tracker({"b": body}, geometry, TrackingParams(), None, None)
+    q, t = tracker._pnp_start(_BodyState("b", body, 1, 0), px, np.ones(6, bool))
+    np.testing.assert_allclose(np.abs(q @ np.asarray(truth.quaternion_wxyz)), 1.0, atol=1e-8)
+    np.testing.assert_allclose(t, np.asarray(truth.translation_mm), atol=1e-6)

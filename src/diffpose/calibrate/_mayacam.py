@@ -69,7 +69,12 @@ from typing import NoReturn
 
 import numpy as np
 
-from ..geometry import BrownConrady, BrownConradyPixels, XrayGeometry, camera_matrix
+from ..geometry import (
+    BrownConrady,
+    BrownConradyPixels,
+    XrayGeometry,
+    geometry_to_camera_matrix,
+)
 from ._linear import geometry_from_parts
 
 SECTIONS = ("image size", "camera matrix", "rotation", "translation", "undistortion")
@@ -172,27 +177,6 @@ def geometry_from_camera_matrix(camera_matrix, rotation, translation, shape,
     frame = np.stack([np.sign(fx) * r[0], np.sign(fy) * r[1], r[2]])
     source = -r.T @ t
     return geometry_from_parts(source, frame, sid, (cx, cy), (du, dv), (rows, cols))
-
-
-def geometry_to_camera_matrix(geometry: XrayGeometry):
-    """OpenCV `(K (3,3), R (3,3), t (3,))` with the same projection as `geometry`.
-
-    `x_cam = R X_world + t`, pixel `= K x_cam / z`, centre of the top-left pixel at (0, 0) (as
-    in diffpose). `R`'s rows are `detector_u`, `detector_v` and the detector normal;
-    `K = [[SID/du, 0, u0], [0, SID/dv, v0], [0, 0, 1]]`; `t = -R source`. A mirrored read-out
-    (`detector_u × detector_v` pointing back to the source) cannot have a proper rotation with
-    positive focal lengths: its `R` has row 1 `-detector_v` and `K[1,1] = -SID/dv` (valid for
-    OpenCV's arithmetic; tools that assume positive focal lengths may not accept it).
-    """
-    if not isinstance(geometry, XrayGeometry):
-        raise TypeError(f"geometry must be a diffpose.XrayGeometry; got "
-                        f"{type(geometry).__name__}.")
-    frame = np.asarray(geometry.detector_frame(), np.float64)
-    if np.linalg.det(frame) < 0:
-        frame = frame * np.array([[1.0], [-1.0], [1.0]])
-    k = camera_matrix(geometry)
-    t = -frame @ np.asarray(geometry.source_mm, np.float64)
-    return k, frame, t
 
 
 # --- files ---------------------------------------------------------------------------------------

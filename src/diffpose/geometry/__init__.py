@@ -14,5 +14,6 @@ from ._xray import XrayGeometry as XrayGeometry
 from ._xray import backproject as backproject
 from ._xray import camera_matrix as camera_matrix
 from ._xray import depth_mm as depth_mm
+from ._xray import geometry_to_camera_matrix as geometry_to_camera_matrix
 from ._xray import project as project
 from ._xray import project_with_depth as project_with_depth

@@ -218,6 +218,27 @@ def camera_matrix(geometry: XrayGeometry) -> np.ndarray:
     return np.array([[f[0], 0.0, c[0]], [0.0, fv, c[1]], [0.0, 0.0, 1.0]])
 
 
+def geometry_to_camera_matrix(geometry: XrayGeometry):
+    """OpenCV `(K (3,3), R (3,3), t (3,))` with the same projection as `geometry`.
+
+    `x_cam = R X_world + t`, pixel `= K x_cam / z`, centre of the top-left pixel at (0, 0) (as
+    in diffpose). `R`'s rows are `detector_u`, `detector_v` and the detector normal;
+    `K = [[SID/du, 0, u0], [0, SID/dv, v0], [0, 0, 1]]`; `t = -R source`. A mirrored read-out
+    (`detector_u × detector_v` pointing back to the source) cannot have a proper rotation with
+    positive focal lengths: its `R` has row 1 `-detector_v` and `K[1,1] = -SID/dv` (valid for
+    OpenCV's arithmetic; tools that assume positive focal lengths may not accept it).
+    """
+    if not isinstance(geometry, XrayGeometry):
+        raise TypeError(f"geometry must be a diffpose.XrayGeometry; got "
+                        f"{type(geometry).__name__}.")
+    frame = np.asarray(geometry.detector_frame(), np.float64)
+    if np.linalg.det(frame) < 0:
+        frame = frame * np.array([[1.0], [-1.0], [1.0]])
+    k = camera_matrix(geometry)
+    t = -frame @ np.asarray(geometry.source_mm, np.float64)
+    return k, frame, t
+
+
 def depth_mm(geometry: XrayGeometry, points_world) -> jnp.ndarray:
     """Distance of points `(…,3)` from the source along the detector normal, mm."""
     d = jnp.asarray(points_world) - geometry.source_mm

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from ..estimate import initial_pose
+from ..geometry import geometry_to_camera_matrix
 from ._detect import Detections, detect_blobs, detect_markers
 from ._find import find_bodies
 from ._step import FrameSolver
@@ -347,13 +348,10 @@ class _Tracker:
     def _pnp_start(self, st, ideal, use):
         """A start pose from ideal pixels `ideal (n,2)` of the beads in `use` by OpenCV's
         SQPnP (no compilation: the clicked first frame needs no `initial_pose` executable),
-        as world `(quat, trans)`; None where it fails or the detector frame is not a proper
-        rotation (OpenCV's camera is right-handed). The registration refines it."""
-        if np.count_nonzero(use) < 4 or np.linalg.det(self.solver.frame) < 0.5:
+        as world `(quat, trans)`, or None where it fails. The registration refines it."""
+        if np.count_nonzero(use) < 4:
             return None
-        fu, fv = np.broadcast_to(np.asarray(self.solver.f, np.float64), (2,))
-        cam = np.array([[fu, 0.0, self.solver.pp[0]], [0.0, fv, self.solver.pp[1]],
-                        [0.0, 0.0, 1.0]])
+        cam, rot, trans = geometry_to_camera_matrix(self.geometry)  # x_cam = rot X + trans
         try:
             ok, rvec, tvec = cv2.solvePnP(
                 np.ascontiguousarray(st.markers[use], np.float64).reshape(-1, 1, 3),
@@ -363,11 +361,9 @@ class _Tracker:
             return None
         if not ok or not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
             return None
-        r_cam = cv2.Rodrigues(rvec)[0]
-        frame = self.solver.frame
-        rot = frame.T @ r_cam
-        trans = frame.T @ np.asarray(tvec, np.float64).ravel() + self.solver.source
-        return _quat_from_matrix(rot), trans
+        body_rot = rot.T @ cv2.Rodrigues(rvec)[0]
+        body_trans = rot.T @ (np.asarray(tvec, np.float64).ravel() - trans)
+        return _quat_from_matrix(body_rot), body_trans
 
     def _click_fit(self, st, clicks, use):
         """Provisional pose from the clicks in `use`: the registration result and every
